@@ -1,0 +1,67 @@
+# Everything runs inside a local virtual environment made on first use, so a fresh
+# machine needs nothing beforehand.  PRESET=cpu (default, minutes on a laptop-class
+# CPU) or PRESET=gpu (the real-training sizes).  ARGS passes extra --field=value
+# overrides to the command behind a target.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PRESET ?= cpu
+RUN    ?= runs
+ARGS   ?=
+export MUJOCO_GL ?= egl
+export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
+
+.PHONY: help install test lint video train-baseline train-rlhf collect label-sim label evaluate paper bench clean
+
+help:
+	@echo "make train-baseline   SAC on the hand-coded reward   (PRESET=cpu|gpu)"
+	@echo "make train-rlhf       dataset -> labels -> reward model -> SAC -> eval"
+	@echo "make paper            the whole study and its report"
+	@echo "make test             the test suite (what CI runs)"
+	@echo "make video | collect | label-sim | label | evaluate | bench | lint"
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -e ".[dev,web]"
+	touch $@
+
+install: $(VENV)/.installed
+
+test: $(VENV)/.installed
+	bash tests/browser_deps.sh
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q tests
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+
+video: $(VENV)/.installed
+	$(PY) -m mjx_stretch.video --out=$(RUN)/videos/scripted.mp4 $(ARGS)
+
+train-baseline: $(VENV)/.installed
+	$(PY) -m train.baseline --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+
+collect: $(VENV)/.installed
+	$(PY) -m train.collect --preset=$(PRESET) $(ARGS)
+
+label-sim: $(VENV)/.installed
+	$(PY) -m train.label_sim --preset=$(PRESET) $(ARGS)
+
+label: $(VENV)/.installed
+	$(PY) -m train.label_server $(ARGS)
+
+train-rlhf: $(VENV)/.installed
+	$(PY) -m train.rlhf --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+
+evaluate: $(VENV)/.installed
+	$(PY) -m eval.evaluate $(ARGS)
+
+paper: $(VENV)/.installed
+	$(PY) -m eval.paper --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+
+bench: $(VENV)/.installed
+	$(PY) -m bench.env_throughput $(ARGS)
+
+clean:
+	rm -rf $(RUN) .pytest_cache .ruff_cache

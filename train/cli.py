@@ -1,0 +1,133 @@
+"""Command-line overrides for config dataclasses.
+
+Every config in the project is a (possibly nested) frozen dataclass with defaults.
+A command line overrides any field as ``--field=value`` and a nested one as
+``--env.episode_length=50``; ``--preset=NAME`` picks a named starting point first.
+Unknown fields and unparsable values are refused with a message that names them,
+because a silently ignored typo in a training config wastes a GPU run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value or override that cannot be accepted."""
+
+
+def _parse_value(text: str, annotation: Any, name: str) -> Any:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        non_none = [a for a in args if a is not type(None)]
+        if text.lower() in ("none", "null"):
+            return None
+        return _parse_value(text, non_none[0], name)
+    if annotation is bool:
+        low = text.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"--{name}: expected a boolean, got {text!r}")
+    if annotation in (int, float, str):
+        try:
+            return annotation(text)
+        except ValueError:
+            raise ConfigError(
+                f"--{name}: expected {annotation.__name__}, got {text!r}"
+            ) from None
+    if origin in (tuple, list) or annotation in (tuple, list):
+        try:
+            value = json.loads(text if text.startswith("[") else f"[{text}]")
+        except json.JSONDecodeError:
+            raise ConfigError(f"--{name}: expected a list like 256,256, got {text!r}") from None
+        return tuple(value) if (origin or annotation) is tuple else list(value)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def override(config: T, overrides: Mapping[str, str]) -> T:
+    """Return ``config`` with dotted-path string overrides applied and type-checked."""
+    nested: dict[str, dict[str, str]] = {}
+    direct: dict[str, Any] = {}
+    fields = {f.name: f for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    hints = typing.get_type_hints(type(config))
+    for key, text in overrides.items():
+        head, _, rest = key.partition(".")
+        if head not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"unknown option --{key} for {type(config).__name__} (known: {known})")
+        if rest:
+            if not dataclasses.is_dataclass(getattr(config, head)):
+                raise ConfigError(f"--{key}: {head} has no sub-fields")
+            nested.setdefault(head, {})[rest] = text
+        else:
+            if dataclasses.is_dataclass(getattr(config, head)):
+                raise ConfigError(f"--{key}: set its fields, e.g. --{key}.<field>=...")
+            direct[head] = _parse_value(text, hints[head], key)
+    for head, sub in nested.items():
+        try:
+            direct[head] = override(getattr(config, head), sub)
+        except ConfigError as e:
+            raise ConfigError(f"in --{head}.*: {e}") from None
+    return dataclasses.replace(config, **direct)  # type: ignore[type-var]
+
+
+def split_argv(argv: Sequence[str]) -> tuple[dict[str, str], list[str]]:
+    """Split ``--key=value`` / ``--key value`` / ``--flag`` into a dict; return leftovers."""
+    out: dict[str, str] = {}
+    rest: list[str] = []
+    i = 0
+    argv = list(argv)
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("--"):
+            key, eq, value = arg[2:].partition("=")
+            if not eq:
+                if i + 1 < len(argv) and not argv[i + 1].startswith("--"):
+                    value = argv[i + 1]
+                    i += 1
+                else:
+                    value = "true"
+            out[key.replace("-", "_")] = value
+        else:
+            rest.append(arg)
+        i += 1
+    return out, rest
+
+
+def parse_config(
+    argv: Sequence[str],
+    presets: Mapping[str, Callable[[], T]],
+    default_preset: str = "cpu",
+    passthrough: Sequence[str] = (),
+) -> tuple[T, dict[str, str]]:
+    """Build a config from ``--preset=`` plus overrides.
+
+    Keys listed in ``passthrough`` (e.g. ``run_root``, ``resume``) are not config
+    fields; they are returned separately for the command to use.
+    """
+    values, rest = split_argv(argv)
+    if rest:
+        raise ConfigError(f"unexpected positional arguments: {rest}")
+    preset = values.pop("preset", default_preset)
+    if preset not in presets:
+        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(presets)})")
+    extra = {k: values.pop(k) for k in list(values) if k in passthrough}
+    return override(presets[preset](), values), extra
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
