@@ -1,0 +1,305 @@
+"""Behavioural tests of the preference reward model and its fusion as a RewardFn.
+
+Sizes are tiny (a few hundred short synthetic trajectories, a (32, 32) MLP) so the
+whole file runs in well under two minutes on a shared CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from models.reward_model import (
+    LearnedReward,
+    RewardModelConfig,
+    RewardModelError,
+    hand_coded_only,
+    member_trajectory_logits,
+    with_blend,
+)
+from train.labels import PreferenceLabel, now_iso
+from train.reward_train import (
+    RewardTrainConfig,
+    load_reward_model,
+    main,
+    pair_table,
+    save_reward_model,
+    synthetic_preferences,
+    train_reward_model,
+)
+
+OBS, ACT, T = 6, 6, 10
+SMALL = dict(hidden_sizes=(32, 32), batch_size=32, max_epochs=60, patience=15)
+
+
+class Ctx(NamedTuple):
+    """Stand-in for mjx_stretch.rewards.RewardContext (only the fields rewards read)."""
+
+    obs: jax.Array
+    action: jax.Array
+    next_obs: jax.Array
+    gripper_pos: jax.Array
+    cup_pos: jax.Array
+    goal_pos: jax.Array
+    cup_up: jax.Array
+    grasped: jax.Array
+    success: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class StandInHand:
+    """A hand-coded reward with the RewardFn protocol: -w * |gripper - cup|."""
+
+    def init_params(self) -> dict[str, Any]:
+        return {"reach": 1.0}
+
+    def __call__(self, params: dict[str, jax.Array], ctx: Any) -> tuple[jax.Array, dict]:
+        reach = -params["reach"] * jnp.linalg.norm(ctx.gripper_pos - ctx.cup_pos)
+        return reach, {"reach": reach}
+
+
+def make_ctx(rng: np.random.Generator, batch: tuple[int, ...] = (), obs_size: int = OBS) -> Ctx:
+    def r(*shape: int) -> jax.Array:
+        return jnp.asarray(rng.normal(size=batch + shape), jnp.float32)
+
+    return Ctx(obs=r(obs_size), action=jnp.clip(r(ACT), -1, 1), next_obs=r(obs_size),
+               gripper_pos=r(3), cup_pos=r(3), goal_pos=r(3), cup_up=r(3),
+               grasped=jnp.zeros(batch), success=jnp.zeros(batch))
+
+
+@pytest.fixture(scope="module")
+def data() -> dict[str, Any]:
+    """Training pairs plus an independent, larger labelled test set (same hidden score)."""
+    train = synthetic_preferences(150, horizon=T, obs_size=OBS, seed=3, tie_fraction=0.1)
+    test = synthetic_preferences(300, horizon=T, obs_size=OBS, seed=3, first_id=1000,
+                                 tie_fraction=0.0)
+    return {
+        "obs": np.concatenate([train.obs, test.obs]),
+        "actions": np.concatenate([train.actions, test.actions]),
+        "ids": train.traj_ids + test.traj_ids, "labels": train.labels, "test": test.labels,
+        "oracle": np.concatenate([train.true_return, test.true_return]),
+    }
+
+
+def fit(data: dict[str, Any], **kw: Any):
+    cfg = RewardTrainConfig(**{**SMALL, **kw})
+    return train_reward_model(data["obs"], data["actions"], data["ids"], data["labels"], cfg,
+                              hand=StandInHand(), hand_stats=(-0.5, 0.2),
+                              test_labels=data["test"], oracle_scores=data["oracle"], log=None)
+
+
+@pytest.fixture(scope="module")
+def trained(data: dict[str, Any]):
+    return fit(data, mode="bradley_terry")
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+@pytest.mark.parametrize("mode", ["classifier", "bradley_terry"])
+def test_learns_hidden_score_above_chance(data, trained, mode) -> None:
+    result = trained if mode == "bradley_terry" else fit(data, mode=mode)
+    m = result.metrics
+    # 600 held-out pairs: chance is 0.5 +- 0.02; the label noise allows ~0.9.
+    assert m["test_accuracy"] > 0.7, m
+    assert m["test_accuracy"] <= m["test_oracle_accuracy"] + 0.05
+    assert len(result.history["val_accuracy"]) == m["epochs_run"]
+
+
+def test_ensemble_members_normalised_separately(data) -> None:
+    result = fit(data, mode="bradley_terry", ensemble=3, max_epochs=20)
+    p = result.params
+    assert p.norm.score_mean.shape == (3,) and p.norm.score_std.shape == (3,)
+    assert all(x.shape[0] == 3 for x in jax.tree.leaves(p.mlp))
+    assert len(set(np.round(np.asarray(p.norm.score_std), 6))) == 3  # own stats per member
+    # Each member's step score, standardised with its own stats, is mean 0 / std 1 over
+    # the data's steps.
+    obs = jnp.asarray(data["obs"][:, :T])
+    raw = jax.vmap(lambda o, a: member_trajectory_logits(
+        result.reward.config, p.mlp, p.norm, o[:, None], a[:, None]), in_axes=1, out_axes=2)(
+        obs, jnp.asarray(data["actions"]))  # [M, N, T] per-step scores (T=1 trajectories)
+    z = (raw - p.norm.score_mean[:, None, None]) / p.norm.score_std[:, None, None]
+    np.testing.assert_allclose(z.mean(axis=(1, 2)), 0.0, atol=1e-3)
+    np.testing.assert_allclose(z.std(axis=(1, 2)), 1.0, atol=1e-3)
+    assert result.metrics["test_accuracy"] > 0.65
+
+
+def test_learned_reward_matches_hand_scale(data, trained) -> None:
+    """Over the dataset's steps the learned reward has the hand-coded reward's mean/std."""
+    r, p = trained.reward, trained.params
+    obs = jnp.asarray(data["obs"][:, :T]).reshape(-1, OBS)
+    act = jnp.asarray(data["actions"]).reshape(-1, ACT)
+    ctx = make_ctx(np.random.default_rng(0), (obs.shape[0],))._replace(obs=obs, action=act)
+    _, terms = jax.jit(jax.vmap(r, in_axes=(None, 0)))(p, ctx)
+    assert abs(float(terms["learned"].mean()) - (-0.5)) < 1e-3
+    assert abs(float(terms["learned"].std()) - 0.2) < 1e-3
+
+
+def test_mean_aggregation_is_horizon_invariant() -> None:
+    cfg = RewardModelConfig(hidden_sizes=(8,))
+    reward = LearnedReward(cfg, obs_size=OBS, action_size=ACT, hand=StandInHand())
+    p = reward.init_params()
+    mlp = jax.tree.map(lambda x: x + 0.1, p.mlp)  # non-zero output layer
+    rng = np.random.default_rng(0)
+    o, a = rng.normal(size=(T, OBS)), rng.normal(size=(T, ACT))
+    one = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(o), jnp.asarray(a))
+    two = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(np.concatenate([o, o])),
+                                   jnp.asarray(np.concatenate([a, a])))
+    np.testing.assert_allclose(one, two, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- ties and bad input
+
+
+def _label(pair: int, left: str, right: str, label: str) -> PreferenceLabel:
+    return PreferenceLabel(pair_id=f"p{pair:05d}", left=left, right=right, label=label,
+                           labeller="sim:r00", source="sim", answered_at=now_iso())
+
+
+def test_ties_dropped_by_default_included_as_half_by_option(data) -> None:
+    labels = data["labels"]
+    n_tie = sum(lab.label == "tie" for lab in labels)
+    assert n_tie > 0
+    dropped = pair_table(labels, data["ids"])
+    assert len(dropped) == len(labels) - n_tie and not (dropped.target == 0.5).any()
+    kept = pair_table(labels, data["ids"], include_ties=True)
+    assert len(kept) == len(labels) and int((kept.target == 0.5).sum()) == n_tie
+    result = fit(data, mode="classifier", include_ties=True, max_epochs=3)
+    assert result.metrics["labels"]["ties_dropped"] == 0
+    assert result.metrics["val_n_pairs"] > result.metrics["val_n_strict"]
+
+
+def test_bad_inputs_name_the_cause(data) -> None:
+    ids = [f"t{i:05d}" for i in range(20)]
+    obs = np.zeros((20, T + 1, OBS), np.float32)
+    act = np.zeros((20, T, ACT), np.float32)
+    cfg = RewardTrainConfig(**SMALL)
+    missing = [_label(0, "t00001", "t00099", "left")]
+    with pytest.raises(RewardModelError, match=r"not in the dataset.*t00099.*p00000"):
+        train_reward_model(obs, act, ids, missing, cfg, hand=StandInHand(), log=None)
+    ties = [_label(i, ids[2 * i], ids[2 * i + 1], "tie") for i in range(10)]
+    for include in (False, True):
+        with pytest.raises(RewardModelError, match="all 10 answered labels are ties"):
+            train_reward_model(obs, act, ids, ties, dataclasses.replace(cfg, include_ties=include),
+                               hand=StandInHand(), log=None)
+    few = [_label(i, ids[2 * i], ids[2 * i + 1], "left") for i in range(2)] + ties[2:]
+    with pytest.raises(RewardModelError, match="only 2 labelled pairs with a strict"):
+        train_reward_model(obs, act, ids, few, cfg, hand=StandInHand(), log=None)
+    with pytest.raises(RewardModelError, match=r"obs \(20, 11, 6\) and actions"):
+        train_reward_model(obs, act[:, :5], ids, few, cfg, hand=StandInHand(), log=None)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def test_save_load_round_trip(tmp_path, trained) -> None:
+    out = save_reward_model(tmp_path / "rm", trained)
+    assert (out / "accuracy.png").stat().st_size > 1000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["best_epoch"] == trained.metrics["best_epoch"] and "history" in metrics
+    reward, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS, action_size=ACT)
+    assert reward.config == trained.reward.config
+    ctx = make_ctx(np.random.default_rng(1), (32,))
+    before = jax.vmap(trained.reward, in_axes=(None, 0))(trained.params, ctx)
+    after = jax.vmap(reward, in_axes=(None, 0))(params, ctx)
+    np.testing.assert_array_equal(np.asarray(before[0]), np.asarray(after[0]))
+    np.testing.assert_array_equal(np.asarray(before[1]["learned"]),
+                                  np.asarray(after[1]["learned"]))
+    assert jax.tree.structure(params) == jax.tree.structure(trained.params)
+
+
+def test_checkpoint_errors(tmp_path, trained) -> None:
+    with pytest.raises(RewardModelError, match="does not exist"):
+        load_reward_model(tmp_path / "nope", hand=StandInHand())
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RewardModelError, match="reward_model.json: missing"):
+        load_reward_model(tmp_path / "empty", hand=StandInHand())
+    out = save_reward_model(tmp_path / "rm", trained, plot=False)
+    with pytest.raises(RewardModelError, match="observations of size 6.*size 37"):
+        load_reward_model(out, hand=StandInHand(), obs_size=37)
+    meta_path = out / "reward_model.json"
+    meta = json.loads(meta_path.read_text())
+    meta["model"]["hidden_sizes"] = [16, 32]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(RewardModelError, match=r"Dense_0.*has shape .*needs"):
+        load_reward_model(out, hand=StandInHand())
+    meta_path.write_text("{not json")
+    with pytest.raises(RewardModelError, match="not valid JSON"):
+        load_reward_model(out, hand=StandInHand())
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def test_switching_reward_params_does_not_retrace(tmp_path, trained) -> None:
+    """Hand-coded <-> learned, and one trained model -> another: new data, same program."""
+    traces = []
+
+    def batched_reward(params, ctx):
+        traces.append(1)  # runs only while tracing
+        reward, terms = jax.vmap(trained.reward, in_axes=(None, 0))(params, ctx)
+        return reward, terms
+
+    step = jax.jit(batched_reward)
+    ctx = make_ctx(np.random.default_rng(2), (16,))
+    untrained = trained.reward.init_params()
+    other = with_blend(trained.params.replace(
+        mlp=jax.tree.map(lambda x: -x, trained.params.mlp)), 0.5, 0.5)
+    _, loaded = load_reward_model(save_reward_model(tmp_path / "rm", trained, plot=False),
+                                  hand=StandInHand())
+    outs = [step(p, ctx)[0] for p in (trained.params, hand_coded_only(trained.params),
+                                      untrained, other, loaded)]
+    assert len(traces) == 1 and step._cache_size() == 1
+    hand_only, _ = jax.vmap(StandInHand(), in_axes=(None, 0))({"reach": jnp.float32(1.0)}, ctx)
+    np.testing.assert_allclose(outs[1], hand_only, rtol=1e-6)
+    assert not np.allclose(outs[0], outs[1])
+
+
+def test_learned_reward_in_jitted_vmapped_step(trained) -> None:
+    """The RewardFn as the env uses it: unbatched ctx, vmapped over envs, under jit."""
+    try:
+        from mjx_stretch.rewards import HandCodedReward, RewardContext
+    except ImportError:  # the env room's module is not there yet
+        HandCodedReward, RewardContext = StandInHand, Ctx
+    reward = dataclasses.replace(trained.reward, hand=HandCodedReward())
+    params = reward.make_params(trained.params.mlp, trained.params.norm, hand_weight=0.3)
+    c = make_ctx(np.random.default_rng(3), (64,))
+    ctx = RewardContext(**c._asdict())
+    r, terms = jax.jit(jax.vmap(reward, in_axes=(None, 0)))(params, ctx)
+    assert r.shape == (64,) and np.isfinite(np.asarray(r)).all()
+    hand_r, hand_terms = jax.vmap(HandCodedReward(), in_axes=(None, 0))(params.hand, ctx)
+    assert set(terms) == set(hand_terms) | {"hand", "learned"}
+    assert all(np.isfinite(np.asarray(v)).all() and v.shape == (64,) for v in terms.values())
+    np.testing.assert_allclose(r, 0.3 * hand_r + terms["learned"], rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_trains_from_a_dataset_directory(tmp_path, capsys) -> None:
+    from train.dataset import save_dataset, synthetic_dataset
+    from train.labels import append_records
+
+    ds = synthetic_dataset(n=40, horizon=8, seed=0, obs_size=OBS)
+    root = save_dataset(ds, tmp_path / "ds")
+    score = ds.arrays["reward_distance"].mean(axis=1)  # a rater who wants the cup at the goal
+    ids = ds.ids
+    labels = [_label(i, ids[2 * i], ids[2 * i + 1],
+                     "left" if score[2 * i] > score[2 * i + 1] else "right") for i in range(20)]
+    append_records(Path(root) / "labels" / "sim.jsonl", labels)
+    out = tmp_path / "rm"
+    code = main([f"--dataset={root}", f"--out={out}", "--max_epochs=5", "--hidden_sizes=16,16",
+                 "--mode=bradley_terry"])
+    assert code == 0, capsys.readouterr().err
+    reward, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS)
+    assert params.norm.obs_mean.shape == (OBS,)
+    assert main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"]) == 1
+    assert main(["--dataset=x", "--no_such_option=1"]) == 2
+    assert "no_such_option" in capsys.readouterr().err
