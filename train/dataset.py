@@ -535,7 +535,7 @@ def synthetic_dataset(n: int = 16, horizon: int = 40, seed: int = 0, obs_size: i
     for i in range(n):
         kind = kinds[i % 4] if n >= 4 else kinds[int(rng.integers(4))]
         sources.append(f"synthetic:{kind}")
-        jitter = float(rng.uniform(0.0, 0.02))
+        jitter = float(rng.uniform(0.0, 0.004))
         cup0 = np.array([0.6, 0.0, 0.05]) + rng.normal(0, 0.02, 3) * [1, 1, 0]
         goal = cup0 + np.array([0.0, 0.3, 0.0]) + rng.normal(0, 0.02, 3) * [1, 1, 0]
         grip0 = cup0 + np.array([-0.2, -0.1, 0.15])
@@ -565,7 +565,7 @@ def synthetic_dataset(n: int = 16, horizon: int = 40, seed: int = 0, obs_size: i
         dist = np.linalg.norm((cup - goal)[:, :2], axis=-1)
         success = ((dist[1:] < 0.05) & (up[1:, 2] > 0.9)).astype(float)
         actions = np.clip(np.diff(grip, axis=0).repeat(2, -1) * 20
-                          + rng.normal(0, jitter * 20, (horizon, 6)), -1, 1)
+                          + rng.normal(0, jitter * 50, (horizon, 6)), -1, 1)
         qpos = np.concatenate([grip, cup, up, np.zeros((t1, max(nq - 9, 0)))], -1)[:, :nq]
         obs = np.concatenate([grip, cup, goal[None].repeat(t1, 0), up,
                               np.zeros((t1, max(obs_size - 12, 0)))], -1)[:, :obs_size]

@@ -1,0 +1,284 @@
+"""Collect a trajectory dataset from a stochastic mix of policies.
+
+    python -m train.collect --preset=cpu --out=datasets/pref500 --n_trajectories=1000
+    python -m train.collect --preset=gpu --out=datasets/mix --sac_run=runs/baseline \
+        --frac_sac=0.3 --frac_scripted=0.5 --frac_random=0.2
+
+The paper's dataset came from a stochastic policy whose behaviour varied: preferences
+are only informative if the two trajectories of a pair differ in ways people care
+about. The default mix is therefore deliberately uneven in quality:
+
+* ``scripted`` (75 %): the pick-and-place controller plus temporally correlated
+  (AR(1)) action noise whose size is drawn per trajectory from ``scripted_noise``. Low
+  noise gives clean lifts and placements, medium noise fumbles, drags and pushes the
+  cup, high noise knocks it over or never reaches it.
+* ``random`` (25 %): pure AR(1) noise actions; the robot wanders, sometimes bumps the cup.
+* ``sac`` (0 % unless ``--sac_run`` is given): a trained SAC policy's own stochastic
+  actions plus AR(1) noise — the behaviour the reward model must learn to judge.
+
+Rollouts are one jitted program: ``jit(vmap(episode))`` over a batch, each episode a
+``lax.scan`` over the fixed horizon; every source is evaluated and selected per
+trajectory with ``where`` (all are cheap next to the physics), so a mix costs one
+compilation. Per-trajectory seeds, sources and noise parameters go in the manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.scripted import ScriptedController
+from train.cli import ConfigError, parse_config, to_dict
+from train.dataset import TrajectoryDataset, make_dataset, save_dataset
+
+SOURCES = ("random", "scripted", "sac")
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """What to collect and from which policies (fractions are normalised to sum 1)."""
+
+    out: str = "datasets/pref500"
+    n_trajectories: int = 1000
+    seed: int = 0
+    batch_size: int = 50              # episodes per jitted call (memory, not results)
+    frac_random: float = 0.25
+    frac_scripted: float = 0.75
+    frac_sac: float = 0.0
+    # Per-trajectory AR(1) action noise: std drawn uniformly in (lo, hi), and the
+    # step-to-step correlation rho in (lo, hi). rho near 1 = slow drifts (purposeful-
+    # looking mistakes), rho 0 = white jitter (jerky motion).
+    scripted_noise: tuple[float, float] = (0.0, 0.9)
+    scripted_rho: tuple[float, float] = (0.0, 0.95)
+    random_noise: tuple[float, float] = (0.4, 1.0)
+    random_rho: tuple[float, float] = (0.5, 0.98)
+    sac_run: str = ""                 # run directory for train.sac.load_policy
+    sac_noise: tuple[float, float] = (0.0, 0.5)
+    sac_rho: tuple[float, float] = (0.0, 0.9)
+    sac_deterministic: bool = False   # use the policy's mean action (noise still added)
+    overwrite: bool = False
+    env: EnvConfig = EnvConfig()
+
+    def __post_init__(self) -> None:
+        if self.n_trajectories < 1 or self.batch_size < 1:
+            raise ConfigError("n_trajectories and batch_size must be >= 1")
+        fr = (self.frac_random, self.frac_scripted, self.frac_sac)
+        if min(fr) < 0 or sum(fr) <= 0:
+            raise ConfigError(f"policy fractions must be >= 0 and not all 0, got {fr}")
+        if self.frac_sac > 0 and not self.sac_run:
+            raise ConfigError("--frac_sac > 0 needs --sac_run=<run dir with a SAC checkpoint>")
+        for name in ("scripted_noise", "scripted_rho", "random_noise", "random_rho",
+                     "sac_noise", "sac_rho"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi or (name.endswith("rho") and hi >= 1):
+                raise ConfigError(f"--{name}: need 0 <= lo <= hi (rho < 1), got {(lo, hi)}")
+
+
+PRESETS: dict[str, Callable[[], CollectConfig]] = {
+    "cpu": lambda: CollectConfig(batch_size=50),
+    "gpu": lambda: CollectConfig(batch_size=500),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Per-trajectory source, noise and seed, fixed before any rollout."""
+
+    seeds: np.ndarray       # [N] uint32
+    source: np.ndarray      # [N] int index into SOURCES
+    noise_std: np.ndarray   # [N] float32
+    noise_rho: np.ndarray   # [N] float32
+
+
+def source_counts(n: int, fractions: Sequence[float]) -> list[int]:
+    """Split ``n`` by ``fractions`` (largest remainders), so the mix is exact, not sampled."""
+    f = np.asarray(fractions, np.float64) / np.sum(fractions)
+    raw = f * n
+    counts = np.floor(raw).astype(int)
+    for i in np.argsort(-(raw - counts), kind="stable")[: n - counts.sum()]:
+        counts[i] += 1
+    return counts.tolist()
+
+
+def make_plan(cfg: CollectConfig) -> Plan:
+    """Draw each trajectory's seed, source (shuffled) and noise parameters from cfg.seed."""
+    n = cfg.n_trajectories
+    rng = np.random.default_rng([cfg.seed, 0xC011])
+    counts = source_counts(n, (cfg.frac_random, cfg.frac_scripted, cfg.frac_sac))
+    source = rng.permutation(np.repeat(np.arange(len(SOURCES)), counts))
+    ranges = {0: (cfg.random_noise, cfg.random_rho), 1: (cfg.scripted_noise, cfg.scripted_rho),
+              2: (cfg.sac_noise, cfg.sac_rho)}
+    u = rng.random((n, 2))
+    std = np.empty(n)
+    rho = np.empty(n)
+    for k, (nr, rr) in ranges.items():
+        m = source == k
+        std[m] = nr[0] + (nr[1] - nr[0]) * u[m, 0]
+        rho[m] = rr[0] + (rr[1] - rr[0]) * u[m, 1]
+    seeds = np.random.SeedSequence([cfg.seed, 0x5EED]).generate_state(n)
+    return Plan(seeds=seeds, source=source.astype(np.int32), noise_std=std.astype(np.float32),
+                noise_rho=rho.astype(np.float32))
+
+
+PolicyFn = Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
+
+
+def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
+                 sac_deterministic: bool = False) -> Callable[..., dict[str, jax.Array]]:
+    """``rollout(keys [B,2], source [B], noise_std [B], noise_rho [B], sac_params)``.
+
+    Returns a dict of batched arrays in the dataset's layout (docs/DATA_FORMAT.md).
+    Jitted once; noise parameters and SAC parameters are data, not constants.
+    """
+    scripted = ScriptedController(env)
+    horizon = env.config.episode_length
+    act_size = env.action_size
+
+    def episode(key: jax.Array, source: jax.Array, std: jax.Array, rho: jax.Array,
+                sac_params: Any) -> dict[str, jax.Array]:
+        k_reset, k_noise0, k_run = jax.random.split(key, 3)
+        state = env.reset(k_reset)
+        f0 = env.trajectory_features(state)
+        z0 = jax.random.normal(k_noise0, (act_size,))
+
+        def step(carry: tuple, k: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
+            state, z = carry
+            k_z, k_pol = jax.random.split(k)
+            z = rho * z + jp.sqrt(1.0 - rho**2) * jax.random.normal(k_z, (act_size,))
+            base = jp.where(source == 1, scripted.act(state), 0.0)
+            if sac_policy is not None:
+                a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
+                base = jp.where(source == 2, a_sac, base)
+            action = jp.clip(base + std * z, -1.0, 1.0)
+            nxt = env.step(state, action)
+            f = env.trajectory_features(nxt)
+            out = {
+                "obs": nxt.obs, "actions": action, "qpos": f["qpos"], "cup_pos": f["cup_pos"],
+                "cup_up": f["cup_up"], "gripper_pos": f["gripper_pos"],
+                "grasped": f["grasped"], "success": nxt.metrics["success"],
+                "done": nxt.done, "unstable": nxt.metrics["unstable"],
+            }
+            for name, v in nxt.metrics.items():
+                if name.startswith("reward/"):
+                    out["reward_" + name[len("reward/"):]] = v
+            return (nxt, z), out
+
+        _, traj = jax.lax.scan(step, (state, z0), jax.random.split(k_run, horizon))
+        first = {"obs": state.obs, "qpos": f0["qpos"], "cup_pos": f0["cup_pos"],
+                 "cup_up": f0["cup_up"], "gripper_pos": f0["gripper_pos"],
+                 "grasped": f0["grasped"]}
+        for k, v in first.items():
+            traj[k] = jp.concatenate([v[None], traj[k]], axis=0)
+        traj["goal_pos"] = f0["goal_pos"]
+        return traj
+
+    return jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None)))
+
+
+def collect(cfg: CollectConfig, log: Callable[[str], None] = print) -> TrajectoryDataset:
+    """Run the plan in batches and assemble the dataset (not yet saved)."""
+    env = CupPlacementEnv(cfg.env)
+    plan = make_plan(cfg)
+    sac_policy, sac_params, sac_info = None, None, {}
+    if cfg.frac_sac > 0:
+        from train.sac import load_policy  # only needed (and importable) with SAC data
+
+        sac_policy, sac_params, sac_conf = load_policy(cfg.sac_run)
+        sac_info = {"run_dir": str(cfg.sac_run), "deterministic": cfg.sac_deterministic,
+                    "config": _jsonable(sac_conf)}
+    rollout = make_rollout(env, sac_policy, cfg.sac_deterministic)
+    n, b = cfg.n_trajectories, min(cfg.batch_size, cfg.n_trajectories)
+    keys = np.stack([np.asarray(jax.random.PRNGKey(int(s))) for s in plan.seeds])
+    chunks: list[dict[str, np.ndarray]] = []
+    t0 = time.time()
+    for start in range(0, n, b):
+        idx = np.arange(start, start + b) % n  # pad the last batch by wrapping around
+        out = rollout(jp.asarray(keys[idx]), jp.asarray(plan.source[idx]),
+                      jp.asarray(plan.noise_std[idx]), jp.asarray(plan.noise_rho[idx]),
+                      sac_params)
+        keep = min(b, n - start)
+        chunks.append({k: np.asarray(v)[:keep].astype(np.float32) for k, v in out.items()})
+        log(f"collect: {start + keep}/{n} trajectories ({time.time() - t0:.1f} s)")
+    arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    names = [SOURCES[int(s)] for s in plan.source]
+    manifest = {
+        "name": Path(cfg.out).name,
+        "seeds": plan.seeds.tolist(),
+        "policy_sources": names,
+        "policy_params": [{"noise_std": round(float(s), 4), "noise_rho": round(float(r), 4)}
+                          for s, r in zip(plan.noise_std, plan.noise_rho, strict=True)],
+        "policies": {
+            "random": {"kind": "AR(1) noise actions", "noise": cfg.random_noise,
+                       "rho": cfg.random_rho},
+            "scripted": {"kind": "mjx_stretch.scripted.ScriptedController + AR(1) noise",
+                         "noise": cfg.scripted_noise, "rho": cfg.scripted_rho},
+            "sac": {"kind": "train.sac policy + AR(1) noise", "noise": cfg.sac_noise,
+                    "rho": cfg.sac_rho, **sac_info},
+        },
+        "env_config": to_dict(cfg.env),
+        "collection": to_dict(cfg),
+        "replay": "key = jax.random.PRNGKey(seed); train.collect.make_rollout(env)(key[None], "
+                  "source, noise_std, noise_rho, sac_params) with SOURCES.index(source)",
+    }
+    return make_dataset(arrays, manifest)
+
+
+def _jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return to_dict(x)
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    return x if isinstance(x, (int, float, str, bool, type(None))) else str(x)
+
+
+def summarize(ds: TrajectoryDataset) -> dict[str, Any]:
+    """Quality spread per source: success at the end, knocked over, lifted — the
+    diversity that makes preferences informative."""
+    a = ds.arrays
+    out: dict[str, Any] = {}
+    src = np.asarray(ds.policy_sources)
+    for name in sorted(set(src.tolist())):
+        m = src == name
+        lifted = (a["cup_pos"][m, :, 2] - a["cup_pos"][m, :1, 2]).max(axis=1) > 0.02
+        moved = np.linalg.norm(a["cup_pos"][m, -1, :2] - a["cup_pos"][m, 0, :2], axis=-1) > 0.02
+        out[name] = {
+            "n": int(m.sum()),
+            "success_final": float(a["success"][m, -1].mean()),
+            "knocked_over": float((a["cup_up"][m, :, 2].min(axis=1) < 0.5).mean()),
+            "lifted": float(lifted.mean()),
+            "cup_moved": float(moved.mean()),
+        }
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        cfg, _ = parse_config(sys.argv[1:] if argv is None else argv, PRESETS)
+    except (ConfigError, ValueError) as e:
+        print(f"train.collect: {e}", file=sys.stderr)
+        return 2
+    out = Path(cfg.out)
+    if (out / "manifest.json").exists() and not cfg.overwrite:
+        print(f"train.collect: {out} already holds a dataset (labels may refer to it); "
+              f"pass --overwrite=true to replace its trajectories", file=sys.stderr)
+        return 2
+    ds = collect(cfg)
+    save_dataset(ds, out, overwrite=cfg.overwrite)
+    print(f"train.collect: wrote {ds.n} trajectories x {ds.horizon} steps to {out}")
+    for name, s in summarize(ds).items():
+        print(f"  {name:9s} " + "  ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
+                                        for k, v in s.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
