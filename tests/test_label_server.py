@@ -1,0 +1,559 @@
+"""API-level tests of the labelling server (train/label_server.py), stdlib HTTP only.
+
+Servers run in a thread on an ephemeral port over a tiny fake dataset (a manifest,
+pairs.json and a few small mp4s made here), except the crash test, which SIGKILLs a
+real ``python -m train.label_server`` process. The browser test reuses
+:func:`make_fake_dataset`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import http.client
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from train import label_server as S
+from train import labels as L
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+def _frames(traj: dict[str, np.ndarray], height: int, width: int) -> np.ndarray:
+    """A cartoon top view of one synthetic trajectory: floor, goal ring, robot, cup.
+
+    Drawn from the trajectory's own cup, gripper and goal positions, so a pair's two
+    videos differ the way the trajectories do (lifted, pushed, knocked over, idle).
+    """
+    yy, xx = np.mgrid[0:height, 0:width]
+
+    def px(p: np.ndarray) -> tuple[float, float]:  # table metres -> (row, col)
+        return (0.8 - p[0]) / 0.5 * height, (p[1] + 0.22) / 0.62 * width
+
+    floor = np.full((height, width, 3), 205, np.uint8)
+    floor[(yy // 16 + xx // 16) % 2 == 0] = 192
+    gr, gc = px(traj["goal_pos"])
+    ring = np.hypot(yy - gr, xx - gc)
+    floor[(ring > height * 0.07) & (ring < height * 0.1)] = (40, 160, 70)
+    base_r, base_c = height * 0.92, width * 0.08
+    n = traj["cup_pos"].shape[0]
+    out = np.empty((n, height, width, 3), np.uint8)
+    for i in range(n):
+        img = floor.copy()
+        cr, cc = px(traj["cup_pos"][i])
+        hr, hc = px(traj["gripper_pos"][i])
+        for s in np.linspace(0, 1, 40):  # the arm: base to gripper
+            r, c = base_r + s * (hr - base_r), base_c + s * (hc - base_c)
+            img[(abs(yy - r) < 2) & (abs(xx - c) < 2)] = (90, 95, 105)
+        img[(abs(yy - base_r) < 10) & (abs(xx - base_c) < 14)] = (45, 50, 60)
+        radius = height * (0.055 + 0.5 * max(0.0, float(traj["cup_pos"][i, 2]) - 0.05))
+        tilt = float(traj["cup_up"][i, 2])
+        cup = ((yy - cr) / radius) ** 2 + ((xx - cc) / (radius * (2 - tilt))) ** 2 < 1
+        img[cup] = (205, 45, 40) if tilt > 0.9 else (120, 40, 40)
+        img[(abs(yy - hr) < 3) & (abs(xx - hc) < 5)] = (30, 30, 35)
+        out[i] = img
+    return out
+
+
+def make_fake_dataset(root: Path, n_traj: int = 6, n_pairs: int = 4, n_frames: int = 12,
+                      height: int = 96, width: int = 128, fps: int = 12) -> Path:
+    """A real-format dataset (train.dataset's synthetic trajectories) plus small videos.
+
+    Pairs are distinct (a, b) combinations of the ``n_traj`` trajectories in a fixed
+    order (more pairs than the paper's disjoint pairing allows, for the concurrency
+    tests). Only per-trajectory videos are made: the page never shows pair videos.
+    """
+    import imageio_ffmpeg
+    import mediapy
+
+    from train.dataset import Pair, save_dataset, save_pairs, synthetic_dataset
+
+    mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
+    ds = synthetic_dataset(n=n_traj, horizon=n_frames - 1, name=root.name)
+    save_dataset(ds, root)
+    ids = ds.ids
+    combos = [(a, b) for i, a in enumerate(ids) for b in ids[i + 1:]]
+    assert n_pairs <= len(combos)
+    save_pairs(root, [Pair(f"p{k:05d}", a, b) for k, (a, b) in enumerate(combos[:n_pairs])])
+    (root / "videos").mkdir(exist_ok=True)
+    for t in ids:
+        mediapy.write_video(root / "videos" / f"{t}.mp4",
+                            _frames(ds.trajectory(t), height, width), fps=fps)
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fake_dataset(tmp_path_factory.mktemp("ds") / "fake", n_pairs=12)
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    return tmp_path / "store"
+
+
+@contextlib.contextmanager
+def running(dataset: Path, store: Path | None, mode: str = "pairs") -> Iterator[str]:
+    """A server in a thread on an ephemeral port; yields its base URL (no trailing /)."""
+    server = S.make_server(S.ServerConfig(dataset=str(dataset), store=str(store or ""),
+                                          port=0, mode=mode))
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05},
+                              daemon=True)
+    thread.start()
+    try:
+        yield server.url.rstrip("/")
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(5)
+
+
+def call(url: str, method: str = "GET", body: Any = None, raw: bytes | None = None,
+         headers: dict[str, str] | None = None) -> tuple[int, Any, Any]:
+    """(status, decoded JSON or bytes, headers) without raising on 4xx/5xx."""
+    data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+    hdrs = {"Content-Type": "application/json"} if data is not None else {}
+    hdrs.update(headers or {})
+    req = urllib.request.Request(url, data=data, method=method, headers=hdrs)
+    try:
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            status, content, rh = resp.status, resp.read(), resp.headers
+    except urllib.error.HTTPError as e:
+        status, content, rh = e.code, e.read(), e.headers
+    if (rh.get("Content-Type") or "").startswith("application/json"):
+        return status, json.loads(content), rh
+    return status, content, rh
+
+
+def raw_get(base: str, path: str, headers: dict[str, str] | None = None
+            ) -> tuple[int, bytes, http.client.HTTPResponse]:
+    """GET a path byte-for-byte as given (urllib would not normalise, but be explicit)."""
+    host, port = base.removeprefix("http://").split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=10)
+    try:
+        conn.putrequest("GET", path, skip_host="Host" in (headers or {}),
+                        skip_accept_encoding=True)
+        for k, v in (headers or {}).items():
+            conn.putheader(k, v)
+        conn.endheaders()
+        resp = conn.getresponse()
+        return resp.status, resp.read(), resp
+    finally:
+        conn.close()
+
+
+def next_item(base: str, labeller: str, **params: str) -> dict[str, Any]:
+    q = "&".join(f"{k}={v}" for k, v in {"labeller": labeller, **params}.items())
+    status, data, _ = call(f"{base}/api/next?{q}")
+    assert status == 200, data
+    return data
+
+
+def answer(base: str, labeller: str, label: str = "left", **override: Any) -> tuple[int, Any]:
+    """Fetch the labeller's next pair and answer it (fields overridable)."""
+    nxt = next_item(base, labeller)
+    it = nxt["item"]
+    body = {"labeller": labeller, "pair_id": it["pair_id"], "left": it["left"],
+            "right": it["right"], "label": label, "shown_at": nxt["shown_at"], **override}
+    status, data, _ = call(f"{base}/api/answer", "POST", body)
+    return status, data
+
+
+def pair_ids(dataset: Path) -> list[str]:
+    return [p["pair_id"] for p in json.loads((dataset / "pairs.json").read_text())["pairs"]]
+
+
+# ----------------------------------------------------------------------------- units
+
+
+def test_parse_range() -> None:
+    pr = S.parse_range
+    assert pr(None, 100) is None
+    assert pr("bytes=0-", 100) == (0, 99)
+    assert pr("bytes=0-9", 100) == (0, 9)
+    assert pr("bytes=90-200", 100) == (90, 99)
+    assert pr("bytes=-10", 100) == (90, 99)
+    assert pr("bytes=-500", 100) == (0, 99)
+    for ignored in ("items=0-1", "bytes=0-1,5-6", "bytes=5-2", "bytes=x-", "bytes=-", "bytes"):
+        assert pr(ignored, 100) is None, ignored
+    for bad in ("bytes=100-", "bytes=-0", "bytes=500-600"):
+        with pytest.raises(S.RangeNotSatisfiable):
+            pr(bad, 100)
+
+
+def test_sides_are_stable_and_mixed() -> None:
+    pairs = [S.Pair(f"p{i:05d}", f"t{2 * i:05d}", f"t{2 * i + 1:05d}") for i in range(64)]
+    first = [S.sides("human:alice", p) for p in pairs]
+    assert first == [S.sides("human:alice", p) for p in pairs]  # same every time
+    assert all(set(s) == {p.a, p.b} for s, p in zip(first, pairs, strict=True))
+    swapped = sum(s[0] == p.b for s, p in zip(first, pairs, strict=True))
+    assert 16 < swapped < 48  # randomised, not always a-left
+    assert first != [S.sides("human:bob", p) for p in pairs]  # per labeller
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def test_label_written_and_resumed_after_restart(dataset: Path, store: Path) -> None:
+    ids = pair_ids(dataset)
+    with running(dataset, store) as base:
+        status, info, _ = call(f"{base}/api/info")
+        assert status == 200 and info["mode"] == "pairs" and info["pairs"] == len(ids)
+        bob_first = next_item(base, "bob")["item"]
+        first = next_item(base, "alice")
+        assert first["done"] == 0 and first["total"] == len(ids)
+        assert first["item"]["pair_id"] == ids[0]
+        assert first["item"]["left_video"] == f"/videos/{first['item']['left']}.mp4"
+        assert answer(base, "alice", "left")[0] == 200
+        status, data = answer(base, "alice", "tie")
+        assert status == 200 and data["done"] == 2 and data["record"]["label"] == "tie"
+    recs = L.read_labels(store / "labels" / "human_alice.jsonl")
+    assert [r.pair_id for r in recs] == ids[:2]
+    assert [r.label for r in recs] == ["left", "tie"]
+    pairs = {p.pair_id: p for p in S.load_label_dataset(dataset).pairs}
+    for r in recs:
+        assert (r.left, r.right) == S.sides("human:alice", pairs[r.pair_id])
+        assert r.labeller == "human:alice" and r.source == "human"
+        assert r.shown_at is not None and L.parse_time(r.shown_at) <= L.parse_time(r.answered_at)
+    # a new server over the same files resumes at the next unanswered pair
+    with running(dataset, store) as base:
+        nxt = next_item(base, "alice")
+        assert nxt["done"] == 2 and nxt["item"]["pair_id"] == ids[2]
+        assert next_item(base, "bob")["item"] == bob_first  # same pair, same sides
+
+
+def test_bad_requests_are_refused_and_write_nothing(dataset: Path, store: Path) -> None:
+    with running(dataset, store) as base:
+        nxt = next_item(base, "carol")
+        it = nxt["item"]
+        good = {"labeller": "carol", "pair_id": it["pair_id"], "left": it["left"],
+                "right": it["right"], "label": "right", "shown_at": nxt["shown_at"]}
+        url = f"{base}/api/answer"
+        cases: list[tuple[int, str, dict[str, Any]]] = [
+            (404, "unknown pair id", {**good, "pair_id": "p99999"}),
+            (400, "pair_id must be a string", {**good, "pair_id": 3}),
+            (400, "label must be one of", {**good, "label": "better"}),
+            (400, "missing field(s): label", {k: v for k, v in good.items() if k != "label"}),
+            (400, "unknown field(s): colour", {**good, "colour": "red"}),
+            (400, "left/right", {**good, "left": it["right"], "right": it["left"]}),
+            (400, "labeller id must be", {**good, "labeller": "../../etc"}),
+            (400, "labeller id must be", {**good, "labeller": ""}),
+            (400, "shown_at", {**good, "shown_at": "yesterday"}),
+            (400, "in the future", {**good, "shown_at": "2999-01-01T00:00:00.000Z"}),
+            (400, "revise must be", {**good, "revise": "yes"}),
+        ]
+        for status, needle, body in cases:
+            got, data, _ = call(url, "POST", body)
+            assert got == status, (body, data)
+            assert needle in data["error"] and data["status"] == status, data
+        raw_cases = [
+            (400, "not valid JSON", b"{not json", {}),
+            (400, "must be a JSON object", b"[1, 2]", {}),
+            (415, "Content-Type must be application/json", json.dumps(good).encode(),
+             {"Content-Type": "text/plain"}),
+            (413, "limit", b"{" + b" " * (S.MAX_BODY_BYTES + 10) + b"}", {}),
+        ]
+        for status, needle, raw, hdrs in raw_cases:
+            got, data, _ = call(url, "POST", raw=raw, headers=hdrs)
+            assert got == status and needle in data["error"], data
+        assert call(f"{base}/api/next")[0] == 400  # no labeller
+        assert call(f"{base}/api/next?labeller=a%20b")[0] == 400
+        assert call(f"{base}/api/next?labeller=ok&mode=other")[0] == 400
+        assert call(f"{base}/api/next?labeller=ok&bogus=1")[0] == 400
+        assert call(f"{base}/api/next?labeller=ok&after=p99999")[0] == 404
+        assert call(f"{base}/api/answer")[0] == 405
+        assert call(f"{base}/api/next?labeller=ok", "POST", {})[0] == 405
+        status, data, hdrs = call(f"{base}/api/answer", "PUT", good)
+        assert status == 405 and hdrs["Allow"]
+        assert call(f"{base}/no/such/page")[0] == 404
+        assert call(f"{base}/api/nothing", "POST", {})[0] == 404
+        # a foreign Host header (DNS rebinding) is refused while bound to loopback
+        assert raw_get(base, "/api/info", {"Host": "evil.example:80"})[0] == 403
+        assert not (store / "labels" / "human_carol.jsonl").exists()
+        # the valid answer is accepted once; a repeat is a 409 unless it says revise
+        assert call(url, "POST", good)[0] == 200
+        status, data, _ = call(url, "POST", good)
+        assert status == 409 and "already answered" in data["error"] and data["done"] == 1
+        status, data, _ = call(url, "POST", {**good, "label": "tie", "revise": True})
+        assert status == 200 and data["done"] == 1
+    recs = L.read_labels(store / "labels" / "human_carol.jsonl")
+    assert [r.label for r in recs] == ["right", "tie"]
+    assert [r.label for r in L.latest_per_pair(recs)] == ["tie"]
+
+
+def test_paths_outside_the_dataset_are_refused(dataset: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    secret = tmp_path / "secret.mp4"
+    secret.write_bytes(b"SECRET-BYTES")
+    (ds / "videos" / "t99999.mp4").symlink_to(secret)  # a link in videos/ pointing out
+    with running(ds, tmp_path / "store") as base:
+        refused = [
+            "/videos/../manifest.json", "/videos/..%2fmanifest.json",
+            "/videos/%2e%2e/%2e%2e/secret.mp4", "/videos/..%2f..%2fsecret.mp4",
+            "/videos/t00000.mp4%00.txt", "/videos/sub/t00000.mp4", "/videos/.hidden.mp4",
+            "/videos/t99999.mp4", "/videos/%2fetc%2fpasswd", "/videos/manifest.json",
+        ]
+        for path in refused:
+            status, body, _ = raw_get(base, path)
+            assert status == 403, (path, status)
+            assert b"SECRET" not in body and b"format_version" not in body
+        for path in ("/../../etc/passwd", "/static/../label_server.py", "/etc/passwd",
+                     "//etc/passwd", "/static/app.js/../../../pairs.json", "/manifest.json"):
+            status, body, _ = raw_get(base, path)
+            assert status == 404, (path, status)
+            assert b"root:" not in body and b"SECRET" not in body
+        assert raw_get(base, "/videos/t12345.mp4")[0] == 404
+
+
+def test_videos_served_with_ranges(dataset: Path, store: Path) -> None:
+    data = (dataset / "videos" / "t00001.mp4").read_bytes()
+    size = len(data)
+    with running(dataset, store) as base:
+        url = "/videos/t00001.mp4"
+        status, body, resp = raw_get(base, url)
+        assert status == 200 and body == data and resp.getheader("Accept-Ranges") == "bytes"
+        assert resp.getheader("Content-Type") == "video/mp4"
+        etag = resp.getheader("ETag")
+        status, body, resp = raw_get(base, url, {"Range": "bytes=0-9"})
+        assert status == 206 and body == data[:10]
+        assert resp.getheader("Content-Range") == f"bytes 0-9/{size}"
+        status, body, _ = raw_get(base, url, {"Range": "bytes=100-"})
+        assert status == 206 and body == data[100:]
+        status, body, _ = raw_get(base, url, {"Range": "bytes=-16"})
+        assert status == 206 and body == data[-16:]
+        status, body, resp = raw_get(base, url, {"Range": f"bytes={size}-"})
+        assert status == 416 and resp.getheader("Content-Range") == f"bytes */{size}"
+        status, body, _ = raw_get(base, url, {"Range": "bytes=0-1,4-5"})
+        assert status == 200 and body == data  # several ranges: whole file, as allowed
+        status, body, _ = raw_get(base, url, {"Range": "bytes=0-9", "If-Range": '"stale"'})
+        assert status == 200 and body == data  # changed since the client's copy: all of it
+        status, body, _ = raw_get(base, url, {"Range": "bytes=0-9", "If-Range": etag})
+        assert status == 206 and body == data[:10]
+        status, body, _ = call(f"{base}{url}", "HEAD")
+        assert status == 200 and body == b""
+        status, page, _ = call(f"{base}/")
+        assert status == 200 and b"/static/app.js" in page
+
+
+def test_two_labellers_at_once(dataset: Path, store: Path) -> None:
+    ids = pair_ids(dataset)
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(3)
+
+    def label_all(who: str) -> None:
+        try:
+            barrier.wait()
+            for _ in ids:
+                status, data = answer(f"{base}", who, "left" if who == "alice" else "right")
+                assert status == 200, data
+        except BaseException as e:  # surface in the main thread
+            errors.append(e)
+
+    with running(dataset, store) as base:
+        threads = [threading.Thread(target=label_all, args=(w,)) for w in ("alice", "bob")]
+        for t in threads:
+            t.start()
+        # meanwhile, two tabs of one labeller race for the same pair: exactly one wins
+        nxt = next_item(base, "carol")
+        it = nxt["item"]
+        body = {"labeller": "carol", "pair_id": it["pair_id"], "left": it["left"],
+                "right": it["right"], "label": "tie", "shown_at": nxt["shown_at"]}
+        results: list[int] = []
+        racers = [threading.Thread(target=lambda: results.append(
+            call(f"{base}/api/answer", "POST", body)[0])) for _ in range(2)]
+        barrier.wait()
+        for t in racers:
+            t.start()
+        for t in [*threads, *racers]:
+            t.join(30)
+        assert not errors, errors
+        assert sorted(results) == [200, 409]
+        assert next_item(base, "alice")["item"] is None
+    for who, label in (("alice", "left"), ("bob", "right")):
+        recs = L.read_labels(store / "labels" / f"human_{who}.jsonl")
+        assert [r.pair_id for r in recs] == ids
+        assert {r.labeller for r in recs} == {f"human:{who}"} and {r.label for r in recs} == {label}
+    assert len(L.read_labels(store / "labels" / "human_carol.jsonl")) == 1
+    assert len(L.read_labels(store / "labels")) == 2 * len(ids) + 1
+
+
+def test_ratings_mode(dataset: Path, store: Path) -> None:
+    with running(dataset, store, mode="ratings") as base:
+        nxt = next_item(base, "dave")
+        assert nxt["mode"] == "ratings" and nxt["total"] == 6 and nxt["item"]["traj_id"] == "t00000"
+        url = f"{base}/api/rating"
+        body = {"labeller": "dave", "traj_id": "t00000", "rating": 4, "shown_at": nxt["shown_at"]}
+        for bad, needle in ((0, "rating must be"), (6, "rating must be"), ("3", "rating must be"),
+                            (True, "rating must be"), (2.0, "rating must be")):
+            status, data, _ = call(url, "POST", {**body, "rating": bad})
+            assert status == 400 and needle in data["error"], bad
+        assert call(url, "POST", {**body, "traj_id": "t77777"})[0] == 404
+        assert call(url, "POST", body)[0] == 200
+        assert call(url, "POST", body)[0] == 409
+        assert next_item(base, "dave")["item"]["traj_id"] == "t00001"
+        # "later" asks for the next one after the current, wrapping round, unanswered only
+        assert next_item(base, "dave", after="t00001")["item"]["traj_id"] == "t00002"
+        assert next_item(base, "dave", after="t00005")["item"]["traj_id"] == "t00001"
+        # item= shows one item again with the current answer (the page's undo)
+        again = next_item(base, "dave", item="t00000")
+        assert again["item"]["traj_id"] == "t00000" and again["item"]["answer"] == 4
+        assert next_item(base, "dave")["item"]["answer"] is None
+        assert call(f"{base}/api/next?labeller=dave&item=t00000&after=t00001")[0] == 400
+        assert call(f"{base}/api/next?labeller=dave&item=t99999")[0] == 404
+        # pair answers still work against a ratings-mode server (mode is the page's default)
+        assert next_item(base, "dave", mode="pairs")["item"]["pair_id"] == "p00000"
+    rs = L.read_ratings(store / "ratings" / "human_dave.jsonl")
+    assert [(r.traj_id, r.rating, r.labeller) for r in rs] == [("t00000", 4, "human:dave")]
+
+
+def test_torn_last_line_is_moved_aside(dataset: Path, store: Path) -> None:
+    ids = pair_ids(dataset)
+    with running(dataset, store) as base:
+        assert answer(base, "erin")[0] == 200
+    path = store / "labels" / "human_erin.jsonl"
+    with open(path, "ab") as f:
+        f.write(b'{"format_version": 1, "kind": "prefer')  # a write cut off by a power cut
+    with running(dataset, store) as base:
+        assert next_item(base, "erin")["item"]["pair_id"] == ids[1]
+        assert answer(base, "erin")[0] == 200
+    assert [r.pair_id for r in L.read_labels(path)] == ids[:2]
+    (aside,) = path.parent.glob("human_erin.jsonl.torn-*")
+    assert aside.read_bytes().startswith(b'{"format_version"')
+
+
+def test_corrupt_store_refused_at_start(dataset: Path, store: Path) -> None:
+    (store / "labels").mkdir(parents=True)
+    (store / "labels" / "human_frank.jsonl").write_text('{"kind": "preference"}\n')
+    with pytest.raises(L.LabelFormatError, match=r"human_frank.jsonl:1"):
+        S.make_server(S.ServerConfig(dataset=str(dataset), store=str(store), port=0))
+
+
+def test_bad_datasets_refused(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(S.DatasetError, match="no such dataset"):
+        S.load_label_dataset(tmp_path / "nope")
+    with pytest.raises(S.DatasetError, match="manifest.json: missing"):
+        S.load_label_dataset(tmp_path)
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    (ds / "videos" / "t00003.mp4").unlink()
+    with pytest.raises(S.DatasetError, match=r"videos missing \(t00003.mp4\)"):
+        S.load_label_dataset(ds, "pairs")
+    S.load_label_dataset(ds, None)  # export needs no videos
+    (ds / "pairs.json").write_text('{"format_version": 1, "pairs": [{"pair_id": "x"}]}')
+    with pytest.raises(S.DatasetError, match="pair #0"):
+        S.load_label_dataset(ds, None)
+    (ds / "pairs.json").write_text("{")
+    with pytest.raises(S.DatasetError, match="not valid JSON"):
+        S.load_label_dataset(ds, None)
+
+
+def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    ids = pair_ids(ds)
+    # a simulated rater's file sits beside the people's: export must take only people
+    sim = L.PreferenceLabel(pair_id=ids[0], left="t00000", right="t00001", label="left",
+                            labeller="sim:r00", source="sim", answered_at=L.now_iso())
+    L.append_records(ds / "labels" / "sim_r00.jsonl", [sim])
+    with running(ds, None) as base:  # default store: the dataset itself
+        for who in ("gina", "hal"):
+            for label in ("left", "skip", "right"):
+                assert answer(base, who, label)[0] == 200
+        body = {"labeller": "gina", "pair_id": ids[0], "label": "tie", "revise": True,
+                "shown_at": None,
+                **dict(zip(("left", "right"), S.sides("human:gina", S.Pair(
+                    ids[0], "t00000", "t00001")), strict=True))}
+        assert call(f"{base}/api/answer", "POST", body)[0] == 200
+        rbody = {"labeller": "gina", "traj_id": "t00002", "rating": 5, "shown_at": None}
+        assert call(f"{base}/api/rating", "POST", rbody)[0] == 200
+    # every file in labels/ reads as one set: people and the simulated rater together
+    assert len(L.read_labels(ds / "labels")) == 1 + 7
+    out, rout = tmp_path / "out" / "human.jsonl", tmp_path / "out" / "human_ratings.jsonl"
+    assert S.main(["export", f"--dataset={ds}", f"--out={out}", f"--ratings_out={rout}"]) == 0
+    got = L.read_labels(out)
+    assert len(got) == 6 and {g.source for g in got} == {"human"}
+    gina = [g for g in got if g.labeller == "human:gina"]
+    assert [(g.pair_id, g.label) for g in gina] == [(ids[1], "skip"), (ids[2], "right"),
+                                                    (ids[0], "tie")]
+    assert [(r.traj_id, r.rating) for r in L.read_ratings(rout)] == [("t00002", 5)]
+    every = tmp_path / "every.jsonl"
+    assert S.main(["export", f"--dataset={ds}", f"--out={every}", "--all_answers=true"]) == 0
+    assert len(L.read_labels(every)) == 7
+    # writing the merge into labels/ would count every answer twice: refused
+    assert S.main(["export", f"--dataset={ds}", f"--out={ds / 'labels' / 'all.jsonl'}"]) == 2
+    assert S.main(["export", f"--dataset={ds}"]) == 2
+    assert S.main(["export", f"--dataset={ds}", f"--out={every}", "--colour=red"]) == 2
+
+
+def _start_process(dataset: Path, port: int = 0, extra: Sequence[str] = ()
+                   ) -> tuple[subprocess.Popen[str], str]:
+    """Start ``python -m train.label_server`` and return it with the URL it printed."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "train.label_server", f"--dataset={dataset}", f"--port={port}",
+         *extra],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 30
+    lines = []
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        m = re.search(r"open (http://\S+?)/? ", line)
+        if m:
+            return proc, m.group(1).rstrip("/")
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()
+    raise AssertionError(f"server did not start: {''.join(lines)}")
+
+
+def test_sigkill_loses_nothing_and_resumes(dataset: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    ids = pair_ids(ds)
+    proc, base = _start_process(ds)
+    try:
+        acked = [answer(base, "ivy", lab)[1]["record"] for lab in ("left", "right", "tie")]
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    port = int(base.rsplit(":", 1)[1])
+    proc, base = _start_process(ds, port)  # the same port, right after the kill
+    try:
+        nxt = next_item(base, "ivy")
+        assert nxt["done"] == 3 and nxt["item"]["pair_id"] == ids[3]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    on_disk = [r.to_json() for r in L.read_labels(ds / "labels" / "human_ivy.jsonl")]
+    assert on_disk == acked
+
+
+def test_command_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert S.main([]) == 2
+    assert "--dataset" in capsys.readouterr().err
+    assert S.main([f"--dataset={tmp_path / 'none'}"]) == 2
+    assert "no such dataset" in capsys.readouterr().err
+    assert S.main(["--dataset=x", "--mode=triples"]) == 2
+    assert "--mode" in capsys.readouterr().err
+    assert S.main(["--dataset=x", "--colour=red"]) == 2
+    assert "unknown option --colour" in capsys.readouterr().err
