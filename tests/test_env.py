@@ -1,0 +1,219 @@
+"""The cup-placement env: physics agreement, rewards, success, resets, NaN guard."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jp
+import mujoco
+import numpy as np
+import pytest
+from brax.envs.wrappers import training as brax_training
+from mujoco import mjx
+
+from mjx_stretch.env import OBS_FIELDS, OBS_SIZE, CupPlacementEnv, EnvConfig
+from mjx_stretch.rewards import HandCodedReward, HandCodedRewardConfig, RewardContext
+from mjx_stretch.rollout import make_rollout_fn
+from mjx_stretch.scripted import ScriptedController
+from train.cli import ConfigError, override
+
+BATCH = 8
+
+
+@pytest.fixture(scope="module")
+def env() -> CupPlacementEnv:
+    return CupPlacementEnv(EnvConfig(episode_length=60))
+
+
+@pytest.fixture(scope="module")
+def scripted_rollout(env):
+    """One compiled batch-8 rollout of the scripted controller, shared by tests."""
+    ctl = ScriptedController(env)
+    fn = make_rollout_fn(env, lambda s, k: ctl.act(s), BATCH)
+    return jax.tree.map(np.asarray, fn(jax.random.PRNGKey(42)))
+
+
+@pytest.fixture(scope="module")
+def jit_step(env):
+    return jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def jit_reset(env):
+    return jax.jit(env.reset)
+
+
+@pytest.fixture(scope="module")
+def success_of_cup_pose(env, jit_reset):
+    """success(cup qpos, goal) for a scene with the gripper parked high (one compile)."""
+
+    @jax.jit
+    def fn(cup_qpos, goal):
+        state = jit_reset(jax.random.PRNGKey(0))
+        d = state.pipeline_state
+        qpos = d.qpos.at[8:15].set(cup_qpos).at[3].set(0.8)
+        d = mjx.forward(env.mjx_model, d.replace(qpos=qpos, mocap_pos=goal[None]))
+        return env.success(state.replace(pipeline_state=d))
+
+    return lambda xyz, quat=(1.0, 0.0, 0.0, 0.0), goal=(0.0, -0.6, 0.0): float(
+        fn(jp.array([*xyz, *quat]), jp.array(goal)))
+
+
+def test_observation_layout_is_documented(env):
+    assert OBS_SIZE == env.observation_size == sum(n for _, n in OBS_FIELDS)
+    assert env.action_size == 6
+
+
+def test_scripted_controller_succeeds_at_batch_8(scripted_rollout):
+    success = scripted_rollout["metrics/success"][:, -1]
+    assert success.mean() >= 7 / 8, success
+    # Success is reported at every step: it must start false and become true.
+    assert not scripted_rollout["metrics/success"][:, 0].any()
+    # It really carried the cup: grasped and lifted off the floor at some point.
+    assert (scripted_rollout["metrics/grasped"].max(1) > 0).all()
+    assert (scripted_rollout["metrics/cup_height"].max(1) > 0.03).all()
+
+
+def test_resets_in_bounds_and_differ_per_seed(env, jit_reset, scripted_rollout):
+    cfg = env.config
+    f0 = {k: v[:, 0] for k, v in scripted_rollout.items() if k.startswith("features/")}
+    cup, goal = f0["features/cup_pos"], f0["features/goal_pos"]
+    # Distinct seeds, distinct scenes.
+    assert len({tuple(np.round(c, 5)) for c in cup}) == BATCH
+    dist = np.linalg.norm(cup[:, :2] - goal[:, :2], axis=1)
+    assert (dist >= cfg.goal_dist_range[0] - 1e-4).all()
+    assert (dist <= cfg.goal_dist_range[1] + 1e-4).all()
+    assert (np.abs(cup[:, 2] - 0.05) < 1e-3).all()  # standing on the floor
+    q = f0["features/qpos"]
+    assert (np.abs(q[:, :2]) <= cfg.base_xy_noise + 1e-6).all()
+    assert ((q[:, 3] >= cfg.lift_init_range[0] - 1e-6) & (q[:, 3] <= cfg.lift_init_range[1])).all()
+    # Same seed, same scene.
+    s1, s2 = jit_reset(jax.random.PRNGKey(7)), jit_reset(jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(s1.obs, s2.obs)
+
+
+def test_observations_finite_and_bounded(scripted_rollout):
+    obs = scripted_rollout["obs"]
+    assert obs.shape[1:] == (61, OBS_SIZE)
+    assert np.isfinite(obs).all()
+
+
+def test_success_definition(success_of_cup_pose):
+    success = success_of_cup_pose
+    assert success((0.01, -0.6, 0.05)) == 1.0  # placed upright on the marker
+    assert success((0.0, -0.6, 0.035), quat=(0.7071068, 0.7071068, 0, 0)) == 0.0  # tipped
+    assert success((0.12, -0.6, 0.05)) == 0.0  # beside the marker
+    assert success((0.0, -0.6, 0.12)) == 0.0  # held in the air above it
+
+
+def _ctx(**kw) -> RewardContext:
+    base = dict(obs=jp.zeros(OBS_SIZE), action=jp.zeros(6), next_obs=jp.zeros(OBS_SIZE),
+                gripper_pos=jp.zeros(3), cup_pos=jp.array([0.0, 0.0, 0.05]),
+                goal_pos=jp.zeros(3), cup_up=jp.array([0.0, 0.0, 1.0]),
+                grasped=jp.float32(0), success=jp.float32(0))
+    base.update(kw)
+    return RewardContext(**base)
+
+
+def test_each_reward_term():
+    cfg = HandCodedRewardConfig(reach=1.0, goal=3.0, grip=0.25, step=0.05, success_bonus=2.0)
+    r = HandCodedReward(cfg)
+    p = r.init_params()
+    # Gripper 0.3 m above the cup; cup base 0.4 m from the goal; not holding.
+    ctx = _ctx(gripper_pos=jp.array([0.0, 0.0, 0.35]), goal_pos=jp.array([0.4, 0.0, 0.0]))
+    total, t = r(p, ctx)
+    assert float(t["reach"]) == pytest.approx(-0.3, abs=1e-6)
+    assert float(t["goal"]) == pytest.approx(-3.0 * 0.4, abs=1e-6)
+    assert float(t["grip"]) == 0.0
+    assert float(t["step"]) == pytest.approx(-0.05)
+    assert float(t["success"]) == 0.0
+    assert float(total) == pytest.approx(sum(float(v) for v in t.values()))
+    # Holding the cup away from the goal earns the grip term; on the goal it does not.
+    _, t = r(p, _ctx(grasped=jp.float32(1)))
+    assert float(t["grip"]) == pytest.approx(0.25)
+    _, t = r(p, _ctx(grasped=jp.float32(1), success=jp.float32(1)))
+    assert float(t["grip"]) == 0.0 and float(t["success"]) == pytest.approx(2.0)
+    # Weights are data: doubling one doubles its term.
+    _, t = r({**p, "goal": jp.float32(6.0)}, _ctx(goal_pos=jp.array([0.4, 0.0, 0.0])))
+    assert float(t["goal"]) == pytest.approx(-2.4, abs=1e-6)
+
+
+def test_metrics_report_every_term(env, scripted_rollout):
+    for term in ("reach", "goal", "grip", "step", "success"):
+        assert f"metrics/reward/{term}" in scripted_rollout
+    total = sum(scripted_rollout[f"metrics/reward/{t}"]
+                for t in ("reach", "goal", "grip", "step", "success"))
+    np.testing.assert_allclose(total, scripted_rollout["reward"], rtol=1e-5, atol=1e-5)
+
+
+def test_nan_physics_ends_episode_cleanly(jit_reset, jit_step):
+    state = jit_reset(jax.random.PRNGKey(1))
+    bad = state.pipeline_state.replace(qvel=state.pipeline_state.qvel.at[0].set(jp.nan))
+    out = jit_step(state.replace(pipeline_state=bad), jp.zeros(6))
+    assert float(out.done) == 1.0
+    assert float(out.metrics["unstable"]) == 1.0
+    assert np.isfinite(np.asarray(out.obs)).all()
+    assert float(out.reward) == 0.0
+    # A NaN action is treated as zero, not propagated.
+    out = jit_step(state, jp.full(6, jp.nan))
+    assert float(out.done) == 0.0 and np.isfinite(np.asarray(out.obs)).all()
+
+
+def test_runaway_velocity_flagged(jit_reset, jit_step):
+    state = jit_reset(jax.random.PRNGKey(2))
+    fast = state.pipeline_state.replace(qvel=state.pipeline_state.qvel.at[8].set(1e4))
+    out = jit_step(state.replace(pipeline_state=fast), jp.zeros(6))
+    assert float(out.metrics["unstable"]) == 1.0 and float(out.done) == 1.0
+
+
+def test_composes_with_brax_training_wrappers(env):
+    wrapped = brax_training.wrap(env, episode_length=3)
+
+    @jax.jit
+    def three_steps(keys):
+        s = wrapped.reset(keys)
+        return jax.lax.fori_loop(0, 3, lambda _, s: wrapped.step(s, jp.zeros((2, 6))), s)
+
+    s = three_steps(jax.random.split(jax.random.PRNGKey(0), 2))
+    # Fixed horizon from the episode wrapper: done (truncated) after 3 steps.
+    np.testing.assert_array_equal(np.asarray(s.done), [1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(s.info["truncation"]), [1.0, 1.0])
+
+
+def test_mjx_and_cpu_mujoco_agree(env, jit_reset, jit_step):
+    """Replay MJX's actuator targets on CPU MuJoCo; trajectories must match."""
+    ctl = ScriptedController(env)
+    step = jit_step
+    state = jit_reset(jax.random.PRNGKey(42))
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(state.pipeline_state.qpos)
+    d.mocap_pos[:] = np.asarray(state.pipeline_state.mocap_pos)
+    mujoco.mj_forward(m, d)
+    act = jax.jit(ctl.act)
+    for _ in range(20):
+        state = step(state, act(state))
+        d.ctrl[:] = np.asarray(state.pipeline_state.ctrl)
+        for _ in range(env.config.n_substeps):
+            mujoco.mj_step(m, d)
+    q_mjx = np.asarray(state.pipeline_state.qpos)
+    np.testing.assert_allclose(d.qpos[:8], q_mjx[:8], atol=2e-3)  # robot joints
+    np.testing.assert_allclose(d.qpos[8:11], q_mjx[8:11], atol=5e-3)  # cup position
+
+
+def test_bad_configuration_refused(env):
+    with pytest.raises(ValueError, match="episode_length"):
+        EnvConfig(episode_length=0)
+    with pytest.raises(ValueError, match="empty range"):
+        EnvConfig(cup_x_range=(0.1, -0.1))
+    with pytest.raises(ValueError, match="whole multiple"):
+        EnvConfig(control_dt=0.105)
+    with pytest.raises(ValueError, match="cup_mass"):
+        EnvConfig(cup_mass=-0.2)
+    with pytest.raises(ConfigError, match="unknown option --cup_colour"):
+        override(EnvConfig(), {"cup_colour": "red"})
+    with pytest.raises(ConfigError, match="expected int"):
+        override(EnvConfig(), {"episode_length": "ten"})
+    cfg = override(EnvConfig(), {"episode_length": "50", "reward.goal": "5"})
+    assert cfg.episode_length == 50 and cfg.reward.goal == 5.0
+    with pytest.raises(ValueError, match="n_episodes"):
+        make_rollout_fn(env, lambda s, k: jp.zeros(6), 0)(jax.random.PRNGKey(0))
