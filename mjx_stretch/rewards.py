@@ -36,8 +36,9 @@ class RewardFn(Protocol):
 
     def init_params(self) -> PyTree: ...
 
-    def __call__(self, params: PyTree, ctx: RewardContext) -> tuple[jax.Array, dict[str, jax.Array]]:
-        ...
+    def __call__(
+        self, params: PyTree, ctx: RewardContext
+    ) -> tuple[jax.Array, dict[str, jax.Array]]: ...
 
 
 @dataclasses.dataclass(frozen=True)

@@ -67,7 +67,8 @@ def override(config: T, overrides: Mapping[str, str]) -> T:
         head, _, rest = key.partition(".")
         if head not in fields:
             known = ", ".join(sorted(fields))
-            raise ConfigError(f"unknown option --{key} for {type(config).__name__} (known: {known})")
+            raise ConfigError(
+                f"unknown option --{key} for {type(config).__name__} (known: {known})")
         if rest:
             if not dataclasses.is_dataclass(getattr(config, head)):
                 raise ConfigError(f"--{key}: {head} has no sub-fields")
