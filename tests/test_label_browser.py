@@ -122,7 +122,7 @@ def _labels(ds: Path, who: str) -> list[L.PreferenceLabel]:
 def test_label_by_click_and_key_survives_kill(browser: Any, tmp_path: Path) -> None:
     from playwright.sync_api import expect
 
-    ds = make_fake_dataset(tmp_path / "demo", n_pairs=4, n_frames=18)
+    ds = make_fake_dataset(tmp_path / "demo", n_pairs=4, n_frames=30)  # 2.5 s clips
     ids = [p.pair_id for p in S.load_label_dataset(ds).pairs]
     proc, base = _start_process(ds)
     port = int(base.rsplit(":", 1)[1])
@@ -131,18 +131,24 @@ def test_label_by_click_and_key_survives_kill(browser: Any, tmp_path: Path) -> N
         p.login("alice")
         shown0 = p.expect_pair(ids[0], 0, 4)
         p.wait_playing()
-        # looping and in step: after the 1.5 s clip ends, both play again, close together
         page = p.page
+        # looping: after the clip ends, both videos play again from the start
         page.evaluate("() => { window.__ends = 0; document.getElementById('video-left')"
                       ".addEventListener('ended', () => window.__ends++); }")
         page.wait_for_function("() => window.__ends >= 1 && !document.getElementById("
-                               "'video-left').paused")
-        page.wait_for_timeout(900)  # mid-clip, for the screenshot
-        drift = page.evaluate(
+                               "'video-left').paused && document.getElementById("
+                               "'video-left').currentTime > 0.05")
+        # in step: knock the right video 0.7 s ahead; the page pulls it back within this
+        # loop (a restart at the next loop would also line them up, hence the loop count)
+        page.evaluate("() => { window.__loop = window.__ends; const l = document."
+                      "getElementById('video-left'); document.getElementById('video-right')"
+                      ".currentTime = l.currentTime + 0.7; }")
+        page.wait_for_function(
             "() => { const l = document.getElementById('video-left'), "
-            "r = document.getElementById('video-right'); "
-            "return Math.abs(l.currentTime - r.currentTime); }")
-        assert drift < 0.3, drift
+            "r = document.getElementById('video-right'); return window.__ends === "
+            "window.__loop && !r.seeking && !l.paused && !r.paused && "
+            "Math.abs(l.currentTime - r.currentTime) < 0.15; }")
+        page.wait_for_timeout(700)  # mid-clip, for the screenshot
         shot = tmp_path / "labelling_page.png"
         page.screenshot(path=str(shot))
         assert shot.stat().st_size > 10_000
