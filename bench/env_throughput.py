@@ -27,10 +27,13 @@ def make_env(reward: str, config: EnvConfig) -> CupPlacementEnv:
     if reward == "hand":
         return CupPlacementEnv(config)
     if reward == "learned":
+        from mjx_stretch.env import OBS_SIZE
+        from mjx_stretch.rewards import HandCodedReward
         from models.reward_model import LearnedReward, RewardModelConfig
 
-        learned = LearnedReward.create(RewardModelConfig(), obs_size=CupPlacementEnv(
-            config).observation_size, action_size=6, hand=config.reward)
+        learned = LearnedReward(RewardModelConfig(), obs_size=OBS_SIZE,
+                                hand=HandCodedReward(config.reward), hand_weight=0.0,
+                                learned_weight=1.0)
         return CupPlacementEnv(config, reward_fn=learned, reward_params=learned.init_params())
     raise SystemExit(f"unknown reward {reward!r} (hand, learned)")
 
