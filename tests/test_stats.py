@@ -1,0 +1,50 @@
+"""The paper's statistics, checked against its own counts."""
+
+import math
+
+import pytest
+
+from eval.stats import PAPER, t_tests, t_tests_from_summary, two_proportion_z_test, wilson_interval
+
+
+def test_z_test_reproduces_the_papers_p_value():
+    # 85% (17/20) without human feedback vs 30% (6/20) with it: the paper's p = 0.00044.
+    k_base, n = PAPER["success"]["baseline"]
+    k_rlhf, _ = PAPER["success"]["rlhf_100"]
+    z = two_proportion_z_test(k_base, n, k_rlhf, n)
+    assert z.z == pytest.approx(3.518, abs=1e-3)
+    assert z.p_value == pytest.approx(PAPER["success_p_value"], abs=1e-5)  # 0.000434
+    # 85% vs 25% is stronger still.
+    assert two_proportion_z_test(17, 20, 5, 20).p_value < z.p_value
+
+
+def test_z_test_edge_cases():
+    assert two_proportion_z_test(10, 10, 10, 10).p_value == pytest.approx(1.0)
+    assert two_proportion_z_test(10, 10, 0, 10).p_value < 1e-4
+    with pytest.raises(ValueError, match="group b"):
+        two_proportion_z_test(3, 10, 11, 10)
+
+
+def test_t_tests_on_the_papers_humanness_summary():
+    (m1, s1), (m2, s2) = PAPER["humanness"]["baseline"], PAPER["humanness"]["rlhf"]
+    t = t_tests_from_summary(m1, s1, 24, m2, s2, 23)
+    # Welch by hand: (1.21 - 2.96) / sqrt(.41^2/24 + .86^2/23)
+    welch = (m1 - m2) / math.sqrt(s1**2 / 24 + s2**2 / 23)
+    assert t.welch_t == pytest.approx(welch, rel=1e-9)
+    assert t.student_p < 1e-10 and t.welch_p < 1e-9
+    assert 30 < t.welch_df < 45
+
+
+def test_t_tests_from_raw_match_summary():
+    a, b = [1, 1, 2, 1, 1, 2], [3, 2, 4, 3, 3]
+    raw = t_tests(a, b)
+    assert raw.mean_a == pytest.approx(8 / 6)
+    assert raw.student_p < 0.01
+    with pytest.raises(ValueError, match="at least 2"):
+        t_tests([1], [2, 3])
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(17, 20)
+    assert lo == pytest.approx(0.640, abs=2e-3) and hi == pytest.approx(0.948, abs=2e-3)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
