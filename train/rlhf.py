@@ -1,0 +1,283 @@
+"""``make train-rlhf``: dataset -> labels -> reward model -> SAC on it -> evaluation.
+
+    python -m train.rlhf --preset=cpu|gpu --run_root=runs [--n_pairs=50|500]
+        [--variant=paper|finetune] [--baseline_run=runs/baseline-...]
+        [--labels=datasets/NAME/labels/human.jsonl] [--dataset=datasets/NAME]
+        [--rounds=2] [--stages=collect,label,reward,sac,eval] [--run_dir=runs/rlhf-...]
+
+Stages, each also runnable alone on an existing run directory (``--run_dir`` and
+``--stages=...``); a stage whose output exists is skipped, so a killed run continues:
+
+1. **collect** trajectories of a stochastic policy (`train.collect`; the paper: a
+   stochastic policy, each trajectory shown once, in random pairs);
+2. **label** them with the simulated rater pool (`train.label_sim`), unless
+   ``--labels`` names people's labels from the labelling page;
+3. **reward**: train the preference classifier (`train.reward_train`);
+4. **sac**: SAC with the learned reward fused into the env step;
+5. **eval**: success over 1000 episodes, simulated humanness, behaviour measures.
+
+Variants: ``paper`` trains SAC from scratch on the learned reward alone (the study's
+method); ``finetune`` starts from ``--baseline_run``'s policy and critic and trains on
+``hand_weight * hand-coded + learned_weight * learned`` (the authors' first proposed
+fix). ``--rounds=K`` (the second fix) repeats collect-label-reward-sac K times, each
+round collecting from the previous round's policy and training the reward model on
+all labels so far.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from train import cli, sac
+from train import run_dir as rd
+from train.collect import CollectConfig
+from train.label_sim import LabelSimConfig
+from train.reward_train import RewardTrainConfig
+
+STAGES = ("collect", "label", "reward", "sac", "eval")
+VARIANTS = ("paper", "finetune")
+
+
+@dataclasses.dataclass(frozen=True)
+class RLHFConfig:
+    """One RLHF run: how many preferences, which variant, and every stage's config."""
+
+    n_pairs: int = 50  # the paper: 50 pairs (100 preferences) and 500 (1000)
+    n_trajectories: int = 0  # 0: two per pair, each trajectory shown once
+    dataset: str = ""  # reuse an existing dataset instead of collecting
+    labels: str = ""  # people's labels (labelling page export); empty: simulated raters
+    variant: str = "paper"
+    baseline_run: str = ""  # finetune: the baseline SAC run to start from
+    hand_weight: float = 0.0  # reward = hand_weight * hand-coded + learned_weight * learned
+    learned_weight: float = 1.0
+    rounds: int = 1
+    stages: tuple[str, ...] = STAGES
+    seed: int = 0
+    eval_episodes: int = 1000
+    behaviour_episodes: int = 200
+    rated_episodes: int = 24
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collect: CollectConfig = dataclasses.field(default_factory=CollectConfig)
+    label: LabelSimConfig = dataclasses.field(default_factory=LabelSimConfig)
+    reward: RewardTrainConfig = dataclasses.field(default_factory=RewardTrainConfig)
+    sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+
+    def __post_init__(self) -> None:
+        if self.n_pairs < 1:
+            raise cli.ConfigError(f"--n_pairs must be >= 1, got {self.n_pairs}")
+        if self.n_trajectories and self.n_trajectories < 2:
+            raise cli.ConfigError("--n_trajectories must be 0 (two per pair) or >= 2")
+        if self.variant not in VARIANTS:
+            raise cli.ConfigError(f"--variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.variant == "finetune" and not self.baseline_run and "sac" in self.stages:
+            raise cli.ConfigError("--variant=finetune needs --baseline_run=<baseline SAC run>")
+        unknown = [s for s in self.stages if s not in STAGES]
+        if unknown:
+            raise cli.ConfigError(f"--stages: unknown stage(s) {unknown} (known: {STAGES})")
+        if self.rounds < 1:
+            raise cli.ConfigError("--rounds must be >= 1")
+        if self.hand_weight == 0 and self.learned_weight == 0:
+            raise cli.ConfigError("--hand_weight and --learned_weight cannot both be 0")
+
+    @property
+    def trajectories(self) -> int:
+        return self.n_trajectories or 2 * self.n_pairs
+
+
+def cpu_config() -> RLHFConfig:
+    """Minutes on two CPU cores: a small SAC, 1000 evaluation episodes cut to 128."""
+    return RLHFConfig(sac=sac.cpu_preset(), eval_episodes=128, behaviour_episodes=32,
+                      rated_episodes=24, collect=CollectConfig(batch_size=50))
+
+
+def gpu_config() -> RLHFConfig:
+    return RLHFConfig(sac=sac.gpu_preset(), collect=CollectConfig(batch_size=500),
+                      reward=RewardTrainConfig(max_epochs=500, patience=50))
+
+
+PRESETS = {"cpu": cpu_config, "gpu": gpu_config}
+_PASSTHROUGH = ("run_root", "run_dir")
+
+
+# ------------------------------------------------------------------------------ stages
+def _log(msg: str) -> None:
+    print(f"[rlhf] {msg}", flush=True)
+
+
+def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
+                  previous_policy: Path | None) -> Path:
+    """Trajectories of a stochastic policy into ``round_dir/dataset`` (or the given one)."""
+    from train.collect import collect
+    from train.dataset import save_dataset
+
+    if cfg.dataset and round_idx == 0:
+        return Path(cfg.dataset)
+    out = round_dir / "dataset"
+    if (out / "manifest.json").exists():
+        _log(f"collect: {out} exists, kept")
+        return out
+    ccfg = dataclasses.replace(cfg.collect, out=str(out), n_trajectories=cfg.trajectories,
+                               seed=cfg.seed + 1000 * round_idx, env=cfg.env)
+    if previous_policy is not None:
+        # Iterative rounds: most data from the current policy, with noise, so the next
+        # reward model learns to rank what this policy does.
+        ccfg = dataclasses.replace(ccfg, frac_sac=0.6, frac_scripted=0.25, frac_random=0.05,
+                                   frac_push=0.10, sac_run=str(previous_policy))
+    ds = collect(ccfg, log=_log)
+    save_dataset(ds, out)
+    _log(f"collect: {ds.n} trajectories -> {out}")
+    return out
+
+
+def stage_label(cfg: RLHFConfig, dataset: Path, round_idx: int) -> Path:
+    """Simulated labels (or people's, when ``--labels`` is given)."""
+    from train.label_sim import run as label_run
+
+    if cfg.labels and round_idx == 0:
+        return Path(cfg.labels)
+    out = dataset / "labels" / f"sim_s{cfg.seed + round_idx}.jsonl"
+    if out.exists():
+        _log(f"label: {out} exists, kept")
+        return out
+    lcfg = dataclasses.replace(cfg.label, dataset=str(dataset), n_pairs=cfg.n_pairs,
+                               seed=cfg.seed + round_idx, pair_seed=cfg.seed + round_idx,
+                               out=str(out))
+    summary = label_run(lcfg, log=_log)
+    _log(f"label: {summary.get('n_labels', '?')} labels -> {out}")
+    return out
+
+
+def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Path],
+                 out: Path) -> Path:
+    """Train the preference reward on every round's data and labels so far."""
+    import numpy as np
+
+    from train.dataset import load_dataset
+    from train.labels import read_labels
+    from train.reward_train import hand_step_stats, save_reward_model, train_reward_model
+
+    if (out / "reward_model.json").exists():
+        _log(f"reward: {out} exists, kept")
+        return out
+    obs, actions, ids, all_labels, hand = [], [], [], [], []
+    for r, (dpath, lpath) in enumerate(zip(datasets, labels, strict=True)):
+        ds = load_dataset(dpath)
+        # Round r's ids t00007 / p00003 become t{r}00007 / p{r}00003: unique across
+        # rounds and still valid ids.
+        renum = (lambda i, r=r: i[0] + str(r * 100000 + int(i[1:]))) if r else (lambda i: i)
+        obs.append(ds.arrays["obs"])
+        actions.append(ds.arrays["actions"])
+        ids += [renum(t) for t in ds.ids]
+        for lab in read_labels(lpath):
+            all_labels.append(dataclasses.replace(
+                lab, pair_id=renum(lab.pair_id), left=renum(lab.left), right=renum(lab.right)))
+        hand.append(ds.arrays)
+    stats = hand_step_stats(hand[0])
+    result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
+                                all_labels, cfg.reward, hand_stats=stats, log=_log)
+    save_reward_model(out, result)
+    m = result.metrics
+    _log(f"reward: val accuracy {m.get('val_accuracy', float('nan')):.3f} -> {out}")
+    return out
+
+
+def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
+    """The cup env with the trained preference reward fused into its step."""
+    from mjx_stretch.rewards import HandCodedReward
+    from train.reward_train import load_reward_model
+
+    reward, params = load_reward_model(
+        reward_model, hand=HandCodedReward(cfg.env.reward),
+        obs_size=CupPlacementEnv(cfg.env).observation_size, action_size=6,
+        hand_weight=cfg.hand_weight, learned_weight=cfg.learned_weight)
+    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
+
+
+def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
+              init_from: Path | None, trainer: Any = None) -> tuple[Path, Any]:
+    """SAC on the learned reward (from scratch, or fine-tuning ``init_from``)."""
+    if (out / "DONE").exists():
+        _log(f"sac: {out} finished before, kept")
+        return out, trainer
+    env = learned_env(cfg, reward_model)
+    trainer = trainer or sac.make_trainer(env, cfg.sac)
+    resume = (out / rd.CONFIG_FILE).exists() and (out / rd.CHECKPOINT_DIR).is_dir()
+    result = sac.train(env, cfg.sac, out, resume=resume, trainer=trainer,
+                       init_from=None if resume else init_from,
+                       extra_config={"reward_model": str(reward_model),
+                                     "hand_weight": cfg.hand_weight,
+                                     "learned_weight": cfg.learned_weight,
+                                     "init_from": str(init_from) if init_from else None})
+    (out / "DONE").write_text(json.dumps({"env_steps": result.env_steps}) + "\n")
+    return out, trainer
+
+
+def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
+    """Success over ``eval_episodes``, humanness and behaviour -> ``out`` (JSON)."""
+    from eval.assess import AssessConfig, assess_policy
+
+    acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_behaviour=cfg.behaviour_episodes,
+                        n_rated=cfg.rated_episodes)
+    result = assess_policy(policy_run, cfg.env, acfg)
+    result.pop("behaviour_dataset")
+    rd.write_json_atomic(out, result)
+    s, h = result["success"], result["humanness"]
+    _log(f"eval: success {s['success_rate']:.1%} over {s['n_episodes']} episodes, "
+         f"humanness {h['mean']:.2f} (sd {h['sd']:.2f}, n={h['n']}) -> {out}")
+    return result
+
+
+# ------------------------------------------------------------------------------ driver
+def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> dict[str, Any]:
+    """All configured stages and rounds in ``run_dir``; returns the final eval (if run)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rd.write_json_atomic(run_dir / "rlhf_config.json", cli.to_dict(cfg))
+    datasets: list[Path] = []
+    labels: list[Path] = []
+    policy: Path | None = None
+    init = Path(cfg.baseline_run) if cfg.variant == "finetune" and cfg.baseline_run else None
+    result: dict[str, Any] = {}
+    for r in range(cfg.rounds):
+        rdir = run_dir if cfg.rounds == 1 else run_dir / f"round{r}"
+        rdir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        if "collect" in cfg.stages or cfg.dataset or (rdir / "dataset").exists():
+            datasets.append(stage_collect(cfg, rdir, r, policy))
+        if "label" in cfg.stages or cfg.labels or datasets:
+            labels.append(stage_label(cfg, datasets[-1], r) if "label" in cfg.stages
+                          else Path(cfg.labels or datasets[-1] / "labels"))
+        model = rdir / "reward_model"
+        if "reward" in cfg.stages:
+            stage_reward(cfg, datasets, labels, model)
+        sac_dir = rdir / "sac"
+        if "sac" in cfg.stages:
+            _, trainer = stage_sac(cfg, model, sac_dir, policy or init, trainer)
+        if sac_dir.exists():
+            policy = sac_dir
+        if "eval" in cfg.stages and policy is not None:
+            result = stage_eval(cfg, policy, rdir / "eval.json")
+        _log(f"round {r}: {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    cfg, extra = cli.parse_config(list(sys.argv[1:] if argv is None else argv), PRESETS,
+                                  "cpu", passthrough=_PASSTHROUGH)
+    if extra.get("run_dir"):
+        run_dir = Path(extra["run_dir"])
+    else:
+        run_dir = rd.new_run_dir(extra.get("run_root", "runs"),
+                                 f"rlhf-{cfg.n_pairs}-{cfg.variant}")
+    _log(f"run directory {run_dir}")
+    return run(cfg, run_dir)
+
+
+if __name__ == "__main__":
+    main()
