@@ -1,0 +1,120 @@
+"""``make train-baseline``: SAC on the cup task with the hand-coded reward.
+
+    python -m train.baseline --preset=cpu|gpu --run_root=runs [--sac.batch_size=512]
+        [--env.episode_length=100] [--env.reward.goal=3.0] [--eval_episodes=1000]
+        [--resume=runs/baseline-gpu-...]
+
+Writes one run directory (see train/run_dir.py) and, at the end, ``eval.json``: the
+final policy on ``eval_episodes`` fresh episodes (success rate with its Wilson 95%
+interval, return, each reward term) next to a uniform-random policy on the same
+episodes, both through the run's one compiled evaluation program.  ``--resume``
+without ``--preset`` resumes with the preset the run was started with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from train import cli, sac
+from train import run_dir as rd
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The SAC run, the env it trains on, and the final evaluation."""
+
+    sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    eval_episodes: int = 1000  # final evaluation (the paper ran 20)
+    eval_seed: int = 2024  # fresh episodes, distinct from the training evals
+    video_episodes: int = 0  # >0: also render that many episodes to <run>/eval.mp4
+
+
+def cpu_config() -> BaselineConfig:
+    """CI-sized: about two minutes on two CPU cores, mostly XLA compilation."""
+    return BaselineConfig(sac=sac.cpu_preset(), eval_episodes=128)
+
+
+def gpu_config() -> BaselineConfig:
+    """One H100: real training, 1000 evaluation episodes."""
+    return BaselineConfig(sac=sac.gpu_preset(), eval_episodes=1000)
+
+
+PRESETS = {"cpu": cpu_config, "gpu": gpu_config}
+_PASSTHROUGH = ("run_root", "resume")
+
+
+def parse_args(argv: Sequence[str]) -> tuple[BaselineConfig, dict[str, str]]:
+    """Config from ``--preset`` + overrides; ``run_root``/``resume``/``preset`` in extras.
+
+    Resuming without ``--preset`` takes the preset recorded in the run's config.json,
+    so ``--resume=DIR`` alone continues a GPU run as a GPU run.
+    """
+    argv = list(argv)
+    values, _ = cli.split_argv(argv)
+    preset = values.get("preset")
+    if preset is None and values.get("resume"):
+        preset = rd.read_config(values["resume"]).get("extra", {}).get("preset", "cpu")
+        argv = [f"--preset={preset}", *argv]
+    cfg, extra = cli.parse_config(argv, PRESETS, "cpu", passthrough=_PASSTHROUGH)
+    extra["preset"] = preset or "cpu"
+    return cfg, extra
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Train, evaluate, write eval.json; returns its contents."""
+    cfg, extra = parse_args(sys.argv[1:] if argv is None else argv)
+    env = CupPlacementEnv(cfg.env)
+    resume = extra.get("resume")
+    run = Path(resume) if resume else rd.new_run_dir(extra.get("run_root", "runs"),
+                                                     f"baseline-{extra['preset']}")
+    print(f"[baseline] run directory {run}", flush=True)
+    trainer = sac.make_trainer(env, cfg.sac)
+    t0 = time.perf_counter()
+    result = sac.train(
+        env, cfg.sac, run, resume=bool(resume), trainer=trainer,
+        extra_config={"command": "train.baseline", "preset": extra["preset"],
+                      "baseline": {"eval_episodes": cfg.eval_episodes,
+                                   "eval_seed": cfg.eval_seed}},
+    )
+    train_s = time.perf_counter() - t0
+    rp = env.reward_params
+    final = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed)
+    rand = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed, random=True)
+    out: dict[str, Any] = {
+        **final.to_dict(),
+        "random_policy": rand.to_dict(),
+        "run_dir": str(run),
+        "env_steps": result.env_steps,
+        "train_call_s": train_s,
+        "walltime_s": result.metrics.get("walltime"),
+        "preset": extra["preset"],
+    }
+    if cfg.video_episodes > 0:
+        from eval import evaluate as ev
+
+        vid = ev.evaluate_policy(
+            env, result.policy_fn, result.params, cfg.video_episodes,
+            cfg.sac.deterministic_eval, cfg.eval_seed, video_path=run / "eval.mp4",
+            video_episodes=cfg.video_episodes)
+        out["video_path"] = vid.video_path
+    rd.write_json_atomic(run / "eval.json", out)
+    lo, hi = final.success_ci95
+    print(
+        f"[baseline] {final.n_episodes} eval episodes: success {final.success_rate:.1%} "
+        f"(95% CI {lo:.1%}-{hi:.1%}), return {final.mean_return:.2f} "
+        f"(random policy: success {rand.success_rate:.1%}, return {rand.mean_return:.2f}) "
+        f"-> {run / 'eval.json'}",
+        flush=True,
+    )
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,402 @@
+"""Run directories: config, checkpoints, metrics JSONL, curve plot, progress line.
+
+Layout of one run::
+
+    <run_dir>/
+      config.json          the full config (SAC, env, what the env is) - resume checks it
+      checkpoints/<step>/  orbax checkpoints, written atomically (tmp dir + rename)
+      metrics.jsonl        one JSON object per epoch (training, losses, eval, timing)
+      reward_curve.png     eval return against env steps; success against wall-clock
+      eval.json            final batch evaluation (written by train.baseline / eval.evaluate)
+
+Everything here is host-side and small; nothing is jitted.  The helpers are pure
+functions or tiny classes with explicit paths, so several runs can be handled in
+one process without global state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import importlib
+import json
+import math
+import os
+import tempfile
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CURVE_FILE = "reward_curve.png"
+CHECKPOINT_DIR = "checkpoints"
+FORMAT_VERSION = 1
+
+
+class RunDirError(RuntimeError):
+    """A run directory that is missing, incomplete or unreadable."""
+
+
+class CheckpointError(RunDirError):
+    """A checkpoint that is missing or cannot be restored."""
+
+
+class ConfigMismatchError(RunDirError):
+    """Resuming a run with a config that differs from the one it was started with."""
+
+
+# --------------------------------------------------------------------------------------
+# JSON helpers
+# --------------------------------------------------------------------------------------
+def _jsonable(x: Any) -> Any:
+    """Plain JSON (no NaN/Infinity, which strict parsers reject): non-finite -> null."""
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)) and np.ndim(x) == 0:
+        x = np.asarray(x).item()
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write JSON via a temp file + rename, so a kill never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(_jsonable(obj), f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------
+# Directory and config
+# --------------------------------------------------------------------------------------
+def new_run_dir(root: str | Path, prefix: str) -> Path:
+    """A fresh ``<root>/<prefix>-<UTC timestamp>[-n]`` directory."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for i in range(1000):
+        path = root / (f"{prefix}-{stamp}" + (f"-{i}" if i else ""))
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise RunDirError(f"could not create a new run directory under {root}")
+
+
+def class_path(obj_or_type: Any) -> str:
+    """``module:QualName`` of a class (or of an object's class)."""
+    t = obj_or_type if isinstance(obj_or_type, type) else type(obj_or_type)
+    return f"{t.__module__}:{t.__qualname__}"
+
+
+def import_path(path: str) -> Any:
+    """Inverse of `class_path`."""
+    module, _, name = path.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def env_description(env: Any) -> dict[str, Any]:
+    """What config.json records about the env: class, its config, sizes."""
+    cfg = getattr(env, "config", None)
+    is_cfg = dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)
+    return {
+        "env_type": class_path(env),
+        "env_config_type": class_path(cfg) if is_cfg else None,
+        "env": dataclasses.asdict(cfg) if is_cfg else None,
+        "observation_size": env.observation_size,
+        "action_size": env.action_size,
+    }
+
+
+def read_config(run_dir: str | Path) -> dict[str, Any]:
+    """The run's config.json, or `RunDirError` naming the path."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not Path(run_dir).is_dir():
+        raise RunDirError(f"run directory {run_dir} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunDirError(f"{path} is missing: {run_dir} is not a run directory") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise RunDirError(f"{path} is unreadable: {e}") from None
+
+
+def dataclass_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Rebuild a (nested) frozen config dataclass from its JSON dict.
+
+    JSON turns tuples into lists and nested dataclasses into dicts; this reverses
+    that from the type hints, and refuses unknown keys (a config file from another
+    version should not load silently).
+    """
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise RunDirError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints.get(name)
+        default = getattr(cls, name, None) if hasattr(cls, name) else None
+        field = next(f for f in dataclasses.fields(cls) if f.name == name)
+        if field.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            default = field.default_factory()  # type: ignore[misc]
+        if isinstance(value, Mapping) and dataclasses.is_dataclass(default):
+            value = dataclass_from_dict(type(default), value)
+        elif isinstance(value, list) and (
+            typing.get_origin(hint) is tuple or hint is tuple or isinstance(default, tuple)
+        ):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def make_env(config_json: Mapping[str, Any]) -> Any:
+    """Rebuild the env a run was trained on from its config.json (default reward).
+
+    Envs are constructed as ``EnvType(config=EnvConfig(**env))`` (the convention of
+    the cup and toy envs) or ``EnvType()`` when the run recorded no env config.
+    """
+    env_type = import_path(config_json["env_type"])
+    if config_json.get("env_config_type") and config_json.get("env") is not None:
+        cfg_type = import_path(config_json["env_config_type"])
+        return env_type(config=dataclass_from_dict(cfg_type, config_json["env"]))
+    return env_type()
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def config_differences(
+    saved: Mapping[str, Any], current: Mapping[str, Any], keys: Iterable[str]
+) -> list[str]:
+    """``'sac.batch_size: run has 256, now 512'`` for every differing leaf under ``keys``."""
+    a = _flatten(_jsonable({k: saved.get(k) for k in keys}))
+    b = _flatten(_jsonable({k: current.get(k) for k in keys}))
+    diffs = []
+    for name in sorted(set(a) | set(b)):
+        old, new = a.get(name, "<absent>"), b.get(name, "<absent>")
+        if old != new:
+            diffs.append(f"{name}: run has {old!r}, now {new!r}")
+    return diffs
+
+
+def check_resume_config(
+    run_dir: str | Path, current: Mapping[str, Any], keys: Sequence[str]
+) -> None:
+    """Refuse (`ConfigMismatchError`) to resume with a config that differs in ``keys``."""
+    diffs = config_differences(read_config(run_dir), current, keys)
+    if diffs:
+        raise ConfigMismatchError(
+            f"refusing to resume {run_dir}: the config differs from its {CONFIG_FILE} in "
+            f"{len(diffs)} field(s):\n  " + "\n  ".join(diffs)
+        )
+
+
+# --------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """All records of metrics.jsonl (a torn last line from a kill is skipped)."""
+    path = Path(run_dir) / METRICS_FILE
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def append_metrics(run_dir: str | Path, record: Mapping[str, Any]) -> None:
+    """Append one record and fsync, so a killed run keeps every finished epoch."""
+    with open(Path(run_dir) / METRICS_FILE, "a") as f:
+        f.write(json.dumps(_jsonable(record), sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def truncate_metrics(run_dir: str | Path, max_step: int) -> list[dict[str, Any]]:
+    """Drop records past ``max_step`` (epochs after the checkpoint a resume starts from).
+
+    Without this, a resumed run would log the killed run's last epochs twice.
+    """
+    kept = [r for r in read_metrics(run_dir) if r.get("step", 0) <= max_step]
+    path = Path(run_dir) / METRICS_FILE
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        for r in kept:
+            f.write(json.dumps(r, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return kept
+
+
+def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Path:
+    """Regenerate reward_curve.png: return vs env steps, success vs wall-clock.
+
+    The left panel is the paper's Fig. 3 (reward curve); the right one is what the
+    10-minute target is judged on (success rate against time, compilation included).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    evals = [r for r in records if r.get("eval/return") is not None]
+    train = [r for r in records if r.get("train/episode_return") is not None]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    if evals:
+        ax1.plot([r["step"] for r in evals], [r["eval/return"] for r in evals], "o-",
+                 label="eval return")
+    if train:
+        ax1.plot([r["step"] for r in train], [r["train/episode_return"] for r in train],
+                 alpha=0.7, label="training episode return")
+    ax1.set_xlabel("env steps")
+    ax1.set_ylabel("episode return")
+    ax1.grid(alpha=0.3)
+    ax1.legend(loc="lower right")
+    succ = [r for r in evals if r.get("eval/success") is not None]
+    if succ:
+        t = [r.get("walltime", 0.0) / 60.0 for r in succ]
+        ax2.plot(t, [r["eval/success"] for r in succ], "o-", color="tab:green",
+                 label="eval success")
+        lo = [r.get("eval/success_lo", r["eval/success"]) for r in succ]
+        hi = [r.get("eval/success_hi", r["eval/success"]) for r in succ]
+        ax2.fill_between(t, lo, hi, color="tab:green", alpha=0.2, label="95% interval")
+        ax2.legend(loc="lower right")
+    ax2.set_ylim(-0.02, 1.02)
+    ax2.set_xlabel("wall-clock minutes (incl. compilation)")
+    ax2.set_ylabel("success rate")
+    ax2.grid(alpha=0.3)
+    fig.suptitle(Path(run_dir).name)
+    fig.tight_layout()
+    out = Path(run_dir) / CURVE_FILE
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------
+class Checkpoints:
+    """A thin wrapper over an orbax CheckpointManager with named items.
+
+    Saves are synchronous: a run only reports a checkpoint once it is final on
+    disk (orbax writes to a temporary directory and renames it), so a kill right
+    after a progress line never loses the checkpoint it announced.
+    """
+
+    def __init__(self, run_dir: str | Path, max_to_keep: int | None = 3, read_only: bool = False):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.path = Path(run_dir).absolute() / CHECKPOINT_DIR
+        if read_only and not self.path.is_dir():
+            raise CheckpointError(f"no checkpoints in {run_dir}: {self.path} does not exist")
+        self._mgr = ocp.CheckpointManager(
+            self.path,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep,
+                enable_async_checkpointing=False,
+                read_only=read_only,
+                create=not read_only,
+            ),
+        )
+
+    def latest_step(self) -> int | None:
+        return self._mgr.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._mgr.all_steps())
+
+    def save(self, step: int, items: Mapping[str, Any]) -> None:
+        args = self._ocp.args.Composite(
+            **{k: self._ocp.args.StandardSave(v) for k, v in items.items()}
+        )
+        self._mgr.save(step, args=args, force=True)
+        self._mgr.wait_until_finished()
+
+    def restore(self, step: int | None, targets: Mapping[str, Any]) -> dict[str, Any]:
+        """Restore ``targets``' items (pytrees giving structure, shapes and shardings)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint found in {self.path}")
+        abstract = {
+            k: jax.tree.map(self._ocp.utils.to_shape_dtype_struct, v) for k, v in targets.items()
+        }
+        args = self._ocp.args.Composite(
+            **{k: self._ocp.args.StandardRestore(v) for k, v in abstract.items()}
+        )
+        try:
+            restored = self._mgr.restore(step, args=args)
+        except Exception as e:  # orbax/tensorstore raise many types for a bad checkpoint
+            raise CheckpointError(
+                f"checkpoint {self.path / str(step)} is corrupt or incompatible: "
+                f"{type(e).__name__}: {e}"
+            ) from e
+        return {k: restored[k] for k in targets}
+
+    def close(self) -> None:
+        self._mgr.close()
+
+
+# --------------------------------------------------------------------------------------
+# Progress line
+# --------------------------------------------------------------------------------------
+def format_duration(seconds: float) -> str:
+    """``1h02m``, ``3m05s``, ``42s``."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+def progress_line(
+    step: int, total: int, steps_per_s: float, elapsed: float, eta: float,
+    eval_return: float | None = None, success: float | None = None,
+) -> str:
+    """One line: steps, rate, latest eval, elapsed and time left."""
+    pct = 100.0 * step / max(total, 1)
+    parts = [f"step {step:>12,}/{total:,} ({pct:5.1f}%)", f"{steps_per_s:>10,.0f} steps/s"]
+    if eval_return is not None:
+        parts.append(f"eval return {eval_return:9.3f}")
+    if success is not None:
+        parts.append(f"success {success:6.1%}")
+    parts.append(f"elapsed {format_duration(elapsed)}")
+    parts.append(f"ETA {format_duration(eta)}")
+    return "[sac] " + " | ".join(parts)
