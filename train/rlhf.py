@@ -235,8 +235,12 @@ def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ driver
-def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> dict[str, Any]:
-    """All configured stages and rounds in ``run_dir``; returns the final eval (if run)."""
+def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> tuple[dict[str, Any], Any]:
+    """All configured stages and rounds in ``run_dir``.
+
+    Returns the final eval (empty if not run) and the SAC trainer, whose compiled
+    programs another run with the same SAC config and reward architecture reuses.
+    """
     run_dir.mkdir(parents=True, exist_ok=True)
     rd.write_json_atomic(run_dir / "rlhf_config.json", cli.to_dict(cfg))
     datasets: list[Path] = []
@@ -264,7 +268,7 @@ def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> dict[str, Any]:
         if "eval" in cfg.stages and policy is not None:
             result = stage_eval(cfg, policy, rdir / "eval.json")
         _log(f"round {r}: {time.perf_counter() - t0:.0f} s")
-    return result
+    return result, trainer
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -276,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         run_dir = rd.new_run_dir(extra.get("run_root", "runs"),
                                  f"rlhf-{cfg.n_pairs}-{cfg.variant}")
     _log(f"run directory {run_dir}")
-    return run(cfg, run_dir)
+    return run(cfg, run_dir)[0]
 
 
 if __name__ == "__main__":

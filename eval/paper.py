@@ -1,0 +1,450 @@
+"""``make paper``: the whole study in one command, and its report.
+
+    python -m eval.paper --preset=cpu|gpu --run_root=runs [--name=paper]
+        [--baseline_run=runs/...]   # reuse a trained baseline
+        [--skip_ours=true]          # only the paper's three policies
+
+1. the baseline: SAC on the hand-coded reward (`train.baseline`);
+2. the paper's RLHF: preference classifiers on 50 and 500 simulated pairs (100 and
+   1000 preferences), SAC from scratch on each learned reward (`train.rlhf`);
+3. ours: RLHF as fine-tuning of the baseline on hand-coded + learned reward, with a
+   second round of preferences on the fine-tuned policy's own behaviour;
+4. evaluation of every policy (and of the scripted controller, as a humanlike
+   reference): success over the paper's 20 trials and over 1000, two-proportion
+   z-tests against the baseline, simulated humanness with Student and Welch t-tests,
+   behaviour measures;
+5. ``report.md`` and ``report.html`` in the run directory, with each table beside the
+   paper's numbers, the figures, the configs and the versions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import json
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.stats import PAPER, t_tests, two_proportion_z_test, wilson_interval
+from mjx_stretch.env import EnvConfig
+from train import cli, sac
+from train import run_dir as rd
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    name: str = "paper"
+    baseline_run: str = ""  # reuse a trained baseline run directory
+    skip_ours: bool = False
+    small_pairs: int = 50  # the paper's 100 preferences
+    large_pairs: int = 500  # the paper's 1000 preferences
+    trials: int = 20  # the paper's evaluation
+    eval_episodes: int = 1000
+    behaviour_episodes: int = 200
+    rated_episodes: int = 24
+    ours_hand_weight: float = 1.0
+    ours_learned_weight: float = 1.0
+    ours_rounds: int = 2
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    baseline_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+    rlhf_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+    finetune_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+    collect_batch: int = 50
+
+    def __post_init__(self) -> None:
+        if self.trials > self.behaviour_episodes:
+            raise cli.ConfigError("--trials must not exceed --behaviour_episodes")
+        if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
+            raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
+
+
+def cpu_config() -> PaperConfig:
+    """A full report within minutes on two CPU cores (the numbers mean little)."""
+    tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=8_192, num_evals=2,
+                               eval_episodes=8, min_replay_size=512)
+    return PaperConfig(
+        env=EnvConfig(episode_length=50), small_pairs=10, large_pairs=30,
+        eval_episodes=64, behaviour_episodes=24, rated_episodes=12, trials=20,
+        baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384),
+        rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1,
+    )
+
+
+def gpu_config() -> PaperConfig:
+    """One H100: the real study, sized to finish within about 20 minutes."""
+    base = sac.gpu_preset()
+    return PaperConfig(
+        baseline_sac=dataclasses.replace(base, num_timesteps=8_000_000, num_evals=16,
+                                         checkpoint_replay=False),
+        rlhf_sac=dataclasses.replace(base, num_timesteps=3_000_000, num_evals=6,
+                                     checkpoint_replay=False),
+        finetune_sac=dataclasses.replace(base, num_timesteps=2_000_000, num_evals=4,
+                                         checkpoint_replay=False, min_replay_size=65_536),
+        collect_batch=500,
+    )
+
+
+PRESETS = {"cpu": cpu_config, "gpu": gpu_config}
+
+
+def _log(msg: str) -> None:
+    print(f"[paper] {msg}", flush=True)
+
+
+# ------------------------------------------------------------------------------ running
+def train_baseline(cfg: PaperConfig, root: Path, preset: str) -> Path:
+    from train import baseline
+
+    out = root / "baseline"
+    if (out / "eval.json").exists():
+        _log(f"baseline: {out} exists, kept")
+        return out
+    if cfg.baseline_run:
+        return Path(cfg.baseline_run)
+    bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env,
+                                   eval_episodes=cfg.eval_episodes)
+    baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists())
+    return out
+
+
+def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str,
+             baseline: Path, trainer: Any = None) -> tuple[Path, Any]:
+    from train import rlhf
+
+    out = root / name
+    is_ours = variant == "finetune"
+    rcfg = rlhf.RLHFConfig(
+        n_pairs=n_pairs, variant=variant, baseline_run=str(baseline) if is_ours else "",
+        hand_weight=cfg.ours_hand_weight if is_ours else 0.0,
+        learned_weight=cfg.ours_learned_weight if is_ours else 1.0,
+        rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
+        eval_episodes=cfg.eval_episodes, behaviour_episodes=cfg.behaviour_episodes,
+        rated_episodes=cfg.rated_episodes,
+        collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
+        sac=cfg.finetune_sac if is_ours else cfg.rlhf_sac,
+        stages=("collect", "label", "reward", "sac"),
+    )
+    _log(f"{name}: {n_pairs} pairs, variant {variant}")
+    _, trainer = rlhf.run(rcfg, out, trainer)
+    return out, trainer
+
+
+def final_policy(run: Path) -> Path:
+    """The SAC directory of an RLHF run (its last round) or the baseline itself."""
+    rounds = sorted(run.glob("round*/sac"))
+    if rounds:
+        return rounds[-1]
+    return run / "sac" if (run / "sac").exists() else run
+
+
+def assess(cfg: PaperConfig, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
+    from eval.assess import AssessConfig, assess_policy
+
+    acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_behaviour=cfg.behaviour_episodes,
+                        n_rated=cfg.rated_episodes)
+    results = {}
+    for name, run in policies.items():
+        cache = root / "assess" / f"{name}.json"
+        if cache.exists():
+            results[name] = json.loads(cache.read_text())
+            continue
+        video = root / "media" / f"{name}.mp4"
+        res = assess_policy(run, cfg.env, acfg, video_path=video if run else None)
+        ds = res.pop("behaviour_dataset")
+        final = np.asarray(ds.arrays["success"])[:, -1] > 0.5
+        res["trials"] = {"n": cfg.trials, "successes": int(final[:cfg.trials].sum())}
+        res["strip"] = str(frame_strip(ds, cfg.env, root / "media" / f"{name}_strip.png"))
+        if run is None:
+            write_policy_video(ds, cfg.env, video)
+        res["video"] = str(video)
+        rd.write_json_atomic(cache, res)
+        results[name] = res
+        s = res["success"]
+        _log(f"assess {name}: success {s['success_rate']:.1%}, "
+             f"humanness {res['humanness']['mean']:.2f}")
+    return results
+
+
+def frame_strip(ds: Any, env_cfg: EnvConfig, path: Path, n_frames: int = 6) -> Path:
+    """The paper's Figs. 1-2: frames of one rollout side by side."""
+    import mediapy
+
+    from mjx_stretch.render import render_trajectory
+
+    qpos = np.asarray(ds.arrays["qpos"][0])
+    idx = np.linspace(0, len(qpos) - 1, n_frames).round().astype(int)
+    frames = render_trajectory(qpos[idx], np.asarray(ds.arrays["goal_pos"][0]), env_cfg,
+                               height=180, width=240)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mediapy.write_image(path, np.concatenate(list(frames), axis=1))
+    return path
+
+
+def write_policy_video(ds: Any, env_cfg: EnvConfig, path: Path, n: int = 4) -> Path:
+    from mjx_stretch.render import render_trajectories, tile, write_video
+
+    qpos = np.asarray(ds.arrays["qpos"][:n])
+    goal = np.asarray(ds.arrays["goal_pos"][:n])
+    return write_video(path, tile(render_trajectories(qpos, goal, env_cfg)),
+                       fps=1.0 / env_cfg.control_dt)
+
+
+# ------------------------------------------------------------------------------ tables
+POLICY_LABELS = {
+    "baseline": "Without human feedback (SAC, hand-coded reward)",
+    "rlhf_small": "RLHF, 100 preferences (paper's method)",
+    "rlhf_large": "RLHF, 1000 preferences (paper's method)",
+    "ours": "Ours: RLHF fine-tuning, hand-coded + learned reward, 2 rounds",
+    "scripted": "Scripted pick-and-place (reference, not learned)",
+}
+
+
+def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    paper = {"baseline": PAPER["success"]["baseline"], "rlhf_small": PAPER["success"][
+        "rlhf_100"], "rlhf_large": PAPER["success"]["rlhf_1000"]}
+    base = results["baseline"]
+    b20 = base["trials"]["successes"], base["trials"]["n"]
+    bN = _count(base)
+    header = ["policy", "paper (20 trials)", "20 trials", "1000 episodes (95% CI)",
+              "z-test vs baseline, 20 trials", "z-test, 1000"]
+    rows, stats = [], {}
+    for name, res in results.items():
+        t = res["trials"]
+        k, n = _count(res)
+        lo, hi = wilson_interval(k, n)
+        p_paper = paper.get(name)
+        cells = [POLICY_LABELS.get(name, name),
+                 f"{p_paper[0] / p_paper[1]:.0%}" if p_paper else "-",
+                 f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
+                 f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
+        if name == "baseline":
+            cells += ["-", "-"]
+        else:
+            z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
+            zN = two_proportion_z_test(*bN, k, n)
+            stats[name] = {"z20": dataclasses.asdict(z20), "zN": dataclasses.asdict(zN)}
+            cells += [f"z = {z20.z:.2f}, p = {z20.p_value:.2g}",
+                      f"z = {zN.z:.2f}, p = {zN.p_value:.2g}"]
+        rows.append(cells)
+    return header, rows, stats
+
+
+def _count(res: dict[str, Any]) -> tuple[int, int]:
+    s = res["success"]
+    n = int(s["n_episodes"])
+    return int(round(s["success_rate"] * n)), n
+
+
+def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
+        "rlhf"]}
+    base = results["baseline"]["humanness"]["ratings"]
+    header = ["policy", "paper mean (sd)", "simulated raters mean (sd), n",
+              "Student t vs baseline", "Welch t vs baseline", "rater score"]
+    rows, stats = [], {}
+    for name, res in results.items():
+        h = res["humanness"]
+        p = paper.get(name)
+        cells = [POLICY_LABELS.get(name, name), f"{p[0]:.2f} ({p[1]:.2f})" if p else "-",
+                 f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
+        if name == "baseline" or h["n"] < 2 or len(base) < 2:
+            cells += ["-", "-"]
+        else:
+            t = t_tests(h["ratings"], base)
+            stats[name] = dataclasses.asdict(t)
+            cells += [f"t = {t.student_t:.2f}, p = {t.student_p:.2g}",
+                      f"t = {t.welch_t:.2f}, p = {t.welch_p:.2g}"]
+        cells.append(f"{h['score_mean']:.2f}")
+        rows.append(cells)
+    return header, rows, stats
+
+
+def table_behaviour(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    keys = [("max_tilt_deg", "max tilt (deg)", "{:.1f}"),
+            ("lifted_fraction", "travel lifted", "{:.0%}"),
+            ("cup_path_m", "cup path (m)", "{:.2f}"),
+            ("path_efficiency", "path efficiency", "{:.2f}"),
+            ("gripper_jerk", "gripper jerk (m/s^3)", "{:.1f}"),
+            ("knocked_over", "knocked over", "{:.0%}"),
+            ("time_to_place_s", "time to place (s)", "{:.1f}")]
+    header = ["policy"] + [k[1] for k in keys]
+    rows = []
+    for name, res in results.items():
+        b = res["behaviour"]
+        rows.append([POLICY_LABELS.get(name, name)] + [
+            fmt.format(b[k]) if k in b and np.isfinite(b[k]) else "-" for k, _, fmt in keys])
+    return header, rows
+
+
+# ------------------------------------------------------------------------------ report
+def _md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _html_table(header: list[str], rows: list[list[str]]) -> str:
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                   for r in rows)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    import jax
+
+    out = {"python": platform.python_version(), "device": jax.devices()[0].device_kind,
+           "backend": jax.default_backend()}
+    for pkg in ("jax", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint",
+                "numpy", "scipy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
+                 runs: dict[str, Path], wall_s: float, preset: str) -> tuple[Path, Path]:
+    """report.md and report.html side by side, from the same blocks."""
+    media = root / "media"
+    media.mkdir(parents=True, exist_ok=True)
+    figures = []
+    for name, run in runs.items():
+        for src, label in ((run / "reward_curve.png", "reward and success curve"),
+                           (run / "reward_model" / "accuracy.png", "classifier accuracy"),
+                           (run / "round0" / "reward_model" / "accuracy.png",
+                            "classifier accuracy, round 0"),
+                           (run / "sac" / "reward_curve.png", "reward and success curve"),
+                           (run / "round1" / "sac" / "reward_curve.png",
+                            "reward and success curve, round 1")):
+            if src.exists():
+                dst = media / f"{name}_{src.parent.name}_{src.name}"
+                shutil.copyfile(src, dst)
+                figures.append((f"{POLICY_LABELS.get(name, name)}: {label}", dst))
+    t1h, t1r, t1s = table_one(results)
+    t2h, t2r, t2s = table_two(results)
+    tbh, tbr = table_behaviour(results)
+    acc_rows = []
+    for name, run in runs.items():
+        for mpath in sorted(run.glob("**/reward_model/metrics.json")):
+            m = json.loads(mpath.read_text())
+            n_pairs = m.get("n_pairs", m.get("pairs_total", "?"))
+            paper_acc = {"rlhf_small": PAPER["classifier_accuracy"][100],
+                         "rlhf_large": PAPER["classifier_accuracy"][1000]}.get(name)
+            ceiling = m.get("val_oracle_accuracy", m.get("oracle_accuracy"))
+            acc_rows.append([
+                f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
+                f"{paper_acc:.1%}" if paper_acc else "-",
+                _pct(m.get("val_accuracy")), _pct(ceiling)])
+    stats = {"table_one": t1s, "table_two": t2s}
+    rd.write_json_atomic(root / "results.json", {"results": results, "stats": stats,
+                                                 "config": cli.to_dict(cfg),
+                                                 "versions": versions(), "wall_s": wall_s})
+    vers = versions()
+    blocks: list[tuple[str, Any]] = [
+        ("h1", "Reproducing 'RLHF for a Stretch RE1 cup task' in JAX"),
+        ("p", f"Preset `{preset}`; device {vers['device']} ({vers['backend']}); "
+              f"wall-clock {wall_s / 60:.1f} min for the whole study. People are "
+              "modelled by the simulated rater pool of docs/RATERS.md."),
+        ("h2", "Table I: task success"),
+        ("table", (t1h, t1r)),
+        ("h2", "Table II: humanness (1-5)"),
+        ("table", (t2h, t2r)),
+        ("h2", "Preference classifier: held-out accuracy"),
+        ("table", (["model", "pairs", "paper", "held-out accuracy",
+                    "raters' own agreement ceiling"], acc_rows)),
+        ("h2", "How each policy moved the cup"),
+        ("table", (tbh, tbr)),
+        ("h2", "Figures"),
+    ]
+    for caption, path in figures:
+        blocks.append(("img", (caption, path.relative_to(root))))
+    for name, res in results.items():
+        if res.get("strip"):
+            blocks.append(("img", (f"{POLICY_LABELS.get(name, name)}: one rollout",
+                                   Path(res["strip"]).relative_to(root))))
+        if res.get("video") and Path(res["video"]).exists():
+            blocks.append(("video", (POLICY_LABELS.get(name, name),
+                                     Path(res["video"]).relative_to(root))))
+    blocks += [("h2", "Configuration"), ("pre", json.dumps(cli.to_dict(cfg), indent=1)),
+               ("h2", "Versions"), ("pre", json.dumps(vers, indent=1))]
+    md_lines, html_parts = [], []
+    for kind, value in blocks:
+        if kind in ("h1", "h2"):
+            md_lines.append(("# " if kind == "h1" else "## ") + value)
+            html_parts.append(f"<{kind}>{html.escape(value)}</{kind}>")
+        elif kind == "p":
+            md_lines.append(value)
+            html_parts.append(f"<p>{html.escape(value)}</p>")
+        elif kind == "table":
+            md_lines.append(_md_table(*value))
+            html_parts.append(_html_table(*value))
+        elif kind == "img":
+            md_lines.append(f"![{value[0]}]({value[1]})")
+            html_parts.append(f"<figure><img src='{value[1]}' alt='{html.escape(value[0])}'>"
+                              f"<figcaption>{html.escape(value[0])}</figcaption></figure>")
+        elif kind == "video":
+            md_lines.append(f"[video: {value[0]}]({value[1]})")
+            html_parts.append(f"<figure><video src='{value[1]}' controls loop muted "
+                              f"width='480'></video><figcaption>{html.escape(value[0])}"
+                              "</figcaption></figure>")
+        elif kind == "pre":
+            md_lines.append(f"```\n{value}\n```")
+            html_parts.append(f"<pre>{html.escape(value)}</pre>")
+        md_lines.append("")
+    md_path, html_path = root / "report.md", root / "report.html"
+    md_path.write_text("\n".join(md_lines))
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
+             "padding:4px 8px;font-size:14px}th{background:#eee}img{max-width:100%}"
+             "pre{background:#f6f6f6;padding:1em;overflow:auto;font-size:12px}")
+    html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>"
+                         f"RLHF Stretch report</title><style>{style}</style></head><body>"
+                         + "\n".join(html_parts) + "</body></html>")
+    return md_path, html_path
+
+
+def _pct(x: Any) -> str:
+    return f"{float(x):.1%}" if isinstance(x, (int, float)) and np.isfinite(x) else "-"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    values, _ = cli.split_argv(argv)
+    preset = values.get("preset", "cpu")
+    cfg, extra = cli.parse_config(argv, PRESETS, "cpu", passthrough=("run_root",))
+    root = Path(extra.get("run_root", "runs")) / cfg.name
+    root.mkdir(parents=True, exist_ok=True)
+    _log(f"run directory {root} (re-running continues where it stopped)")
+    t0 = time.perf_counter()
+    baseline = train_baseline(cfg, root, preset)
+    runs: dict[str, Path] = {"baseline": baseline}
+    trainer = None
+    runs["rlhf_small"], trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper",
+                                           baseline, trainer)
+    runs["rlhf_large"], trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper",
+                                           baseline, trainer)
+    if not cfg.skip_ours:
+        runs["ours"], trainer = run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune",
+                                         baseline, None)
+    policies: dict[str, Path | None] = {name: final_policy(run) for name, run in runs.items()}
+    policies["scripted"] = None
+    results = assess(cfg, policies, root)
+    wall = time.perf_counter() - t0
+    md_path, html_path = write_report(root, cfg, results, runs, wall, preset)
+    _log(f"report: {md_path} and {html_path} ({wall / 60:.1f} min)")
+    return results
+
+
+if __name__ == "__main__":
+    main()
