@@ -191,3 +191,16 @@ def test_default_pool_is_valid_and_distinct() -> None:
     assert any(r.gamma < 1 for r in pool) and any(r.skip_threshold is not None for r in pool)
     with pytest.raises(ValueError):
         RaterParams("bad", eps=1.5)
+
+
+def test_likert_summary_reads_rollout_output() -> None:
+    from train.raters import likert_summary
+
+    ds = synthetic_dataset(n=8, horizon=20, seed=4)
+    a = ds.arrays
+    traj = {f"features/{k}": a[k] for k in ("cup_pos", "cup_up", "gripper_pos")}
+    traj["features/goal_pos"] = np.repeat(a["goal_pos"][:, None], 21, axis=1)
+    traj["metrics/success"], traj["actions"] = a["success"], a["actions"]
+    s = likert_summary(traj, control_dt=0.1, seed=1)
+    assert s["n_ratings"] == 24 and 1.0 <= s["mean"] <= 5.0
+    assert s == likert_summary(dict(a), control_dt=0.1, seed=1) | {"ratings": s["ratings"]}

@@ -8,11 +8,14 @@ The paper's dataset came from a stochastic policy whose behaviour varied: prefer
 are only informative if the two trajectories of a pair differ in ways people care
 about. The default mix is therefore deliberately uneven in quality:
 
-* ``scripted`` (75 %): the pick-and-place controller plus temporally correlated
+* ``scripted`` (65 %): the pick-and-place controller plus temporally correlated
   (AR(1)) action noise whose size is drawn per trajectory from ``scripted_noise``. Low
   noise gives clean lifts and placements, medium noise fumbles, drags and pushes the
   cup, high noise knocks it over or never reaches it.
-* ``random`` (25 %): pure AR(1) noise actions; the robot wanders, sometimes bumps the cup.
+* ``push`` (20 %): :class:`PushController` slides the cup along the floor to the goal
+  (plus the same kind of noise) — the "solution" a distance reward invites and people
+  rate lower than a lift, so the data must show it.
+* ``random`` (15 %): pure AR(1) noise actions; the robot wanders, sometimes bumps the cup.
 * ``sac`` (0 % unless ``--sac_run`` is given): a trained SAC policy's own stochastic
   actions plus AR(1) noise — the behaviour the reward model must learn to judge.
 
@@ -40,7 +43,7 @@ from mjx_stretch.scripted import ScriptedController
 from train.cli import ConfigError, parse_config, to_dict
 from train.dataset import TrajectoryDataset, make_dataset, save_dataset
 
-SOURCES = ("random", "scripted", "sac")
+SOURCES = ("random", "scripted", "sac", "push")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,13 +54,14 @@ class CollectConfig:
     n_trajectories: int = 1000
     seed: int = 0
     batch_size: int = 50              # episodes per jitted call (memory, not results)
-    frac_random: float = 0.25
-    frac_scripted: float = 0.75
+    frac_random: float = 0.15
+    frac_scripted: float = 0.65
     frac_sac: float = 0.0
+    frac_push: float = 0.2
     # Per-trajectory AR(1) action noise: std drawn uniformly in (lo, hi), and the
     # step-to-step correlation rho in (lo, hi). rho near 1 = slow drifts (purposeful-
     # looking mistakes), rho 0 = white jitter (jerky motion).
-    scripted_noise: tuple[float, float] = (0.0, 0.9)
+    scripted_noise: tuple[float, float] = (0.0, 0.12)
     scripted_rho: tuple[float, float] = (0.0, 0.95)
     random_noise: tuple[float, float] = (0.4, 1.0)
     random_rho: tuple[float, float] = (0.5, 0.98)
@@ -65,19 +69,21 @@ class CollectConfig:
     sac_noise: tuple[float, float] = (0.0, 0.5)
     sac_rho: tuple[float, float] = (0.0, 0.9)
     sac_deterministic: bool = False   # use the policy's mean action (noise still added)
+    push_noise: tuple[float, float] = (0.0, 0.1)
+    push_rho: tuple[float, float] = (0.0, 0.95)
     overwrite: bool = False
     env: EnvConfig = EnvConfig()
 
     def __post_init__(self) -> None:
         if self.n_trajectories < 1 or self.batch_size < 1:
             raise ConfigError("n_trajectories and batch_size must be >= 1")
-        fr = (self.frac_random, self.frac_scripted, self.frac_sac)
+        fr = (self.frac_random, self.frac_scripted, self.frac_sac, self.frac_push)
         if min(fr) < 0 or sum(fr) <= 0:
             raise ConfigError(f"policy fractions must be >= 0 and not all 0, got {fr}")
         if self.frac_sac > 0 and not self.sac_run:
             raise ConfigError("--frac_sac > 0 needs --sac_run=<run dir with a SAC checkpoint>")
         for name in ("scripted_noise", "scripted_rho", "random_noise", "random_rho",
-                     "sac_noise", "sac_rho"):
+                     "sac_noise", "sac_rho", "push_noise", "push_rho"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi or (name.endswith("rho") and hi >= 1):
                 raise ConfigError(f"--{name}: need 0 <= lo <= hi (rho < 1), got {(lo, hi)}")
@@ -113,10 +119,11 @@ def make_plan(cfg: CollectConfig) -> Plan:
     """Draw each trajectory's seed, source (shuffled) and noise parameters from cfg.seed."""
     n = cfg.n_trajectories
     rng = np.random.default_rng([cfg.seed, 0xC011])
-    counts = source_counts(n, (cfg.frac_random, cfg.frac_scripted, cfg.frac_sac))
+    counts = source_counts(n, (cfg.frac_random, cfg.frac_scripted, cfg.frac_sac,
+                                cfg.frac_push))
     source = rng.permutation(np.repeat(np.arange(len(SOURCES)), counts))
     ranges = {0: (cfg.random_noise, cfg.random_rho), 1: (cfg.scripted_noise, cfg.scripted_rho),
-              2: (cfg.sac_noise, cfg.sac_rho)}
+              2: (cfg.sac_noise, cfg.sac_rho), 3: (cfg.push_noise, cfg.push_rho)}
     u = rng.random((n, 2))
     std = np.empty(n)
     rho = np.empty(n)
@@ -132,6 +139,62 @@ def make_plan(cfg: CollectConfig) -> Plan:
 PolicyFn = Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
 
 
+@dataclasses.dataclass(frozen=True)
+class PushConfig:
+    gain: float = 0.8
+    hover_height: float = 0.17   # gripper point height while moving around the cup
+    push_height: float = 0.05    # gripper point height while pushing (the cup's middle)
+    standoff: float = 0.075      # m behind the cup's centre (cup radius 3.5 cm + finger)
+    align_tol: float = 0.02      # m off the push line that still counts as behind the cup
+    push_step: float = 0.012     # m commanded per step along the push line
+    clear_height: float = 0.145  # below this the gripper does not move sideways (empty)
+
+
+class PushController:
+    """Slides the cup to the goal along the floor instead of lifting it.
+
+    The other way to "solve" the task, and the one a distance-reward policy tends to
+    find: people rate it lower than a lift (docs/RATERS.md), so a dataset needs such
+    trajectories for preferences to teach the difference. Stateless like
+    ``mjx_stretch.scripted.ScriptedController``: go high, move behind the cup on the
+    goal line, descend, push along the line, rise once the cup is on the goal.
+    """
+
+    def __init__(self, env: CupPlacementEnv, config: PushConfig = PushConfig()) -> None:
+        self.env = env
+        self.config = config
+
+    def act(self, state: Any) -> jax.Array:
+        env, cfg, ecfg = self.env, self.config, self.env.config
+        f = env.trajectory_features(state)
+        q, grip, cup, goal = f["qpos"], f["gripper_pos"], f["cup_pos"], f["goal_pos"]
+        to_goal = goal[:2] - cup[:2]
+        dist = jp.linalg.norm(to_goal)
+        u = to_goal / jp.maximum(dist, 1e-6)
+        behind = cup[:2] - cfg.standoff * u
+        rel = grip[:2] - cup[:2]
+        along = rel @ u
+        across = jp.abs(rel @ jp.array([-u[1], u[0]]))
+        in_line = (along < -0.5 * cfg.standoff) & (across < cfg.align_tol)
+        low = grip[2] < cfg.push_height + 0.02
+        at_behind = jp.linalg.norm(grip[:2] - behind) < cfg.align_tol
+        done = (f["success"] > 0.5) | (dist < 0.5 * ecfg.goal_radius) | (f["cup_up"][2] < 0.8)
+        pushing = in_line & low & ~done
+        high = grip[2] > cfg.clear_height
+        e_move = jp.where(high, behind - grip[:2], 0.0)
+        e_xy = jp.where(pushing, u * jp.minimum(cfg.push_step, dist), e_move)
+        e_xy = jp.where(done, 0.0, e_xy)
+        z_t = jp.where((at_behind | pushing) & ~done, cfg.push_height, cfg.hover_height)
+        c, s_ = jp.cos(q[2]), jp.sin(q[2])
+        e_b = jp.array([c * e_xy[0] + s_ * e_xy[1], -s_ * e_xy[0] + c * e_xy[1]])
+        dt = ecfg.control_dt
+        drive = jp.clip(cfg.gain * e_b[0] / (ecfg.max_wheel_speed * dt), -1.0, 1.0)
+        arm = jp.clip(cfg.gain * -e_b[1] / (ecfg.max_arm_speed * dt), -1.0, 1.0)
+        lift = jp.clip(cfg.gain * (z_t - grip[2]) / (ecfg.max_lift_speed * dt), -1.0, 1.0)
+        wrist = jp.clip(-cfg.gain * q[5] / (ecfg.max_wrist_speed * dt), -1.0, 1.0)
+        return jp.array([drive, drive, lift, arm, wrist, -1.0])
+
+
 def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
                  sac_deterministic: bool = False) -> Callable[..., dict[str, jax.Array]]:
     """``rollout(keys [B,2], source [B], noise_std [B], noise_rho [B], sac_params)``.
@@ -140,6 +203,7 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
     Jitted once; noise parameters and SAC parameters are data, not constants.
     """
     scripted = ScriptedController(env)
+    pusher = PushController(env)
     horizon = env.config.episode_length
     act_size = env.action_size
 
@@ -155,6 +219,7 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
             k_z, k_pol = jax.random.split(k)
             z = rho * z + jp.sqrt(1.0 - rho**2) * jax.random.normal(k_z, (act_size,))
             base = jp.where(source == 1, scripted.act(state), 0.0)
+            base = jp.where(source == 3, pusher.act(state), base)
             if sac_policy is not None:
                 a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
                 base = jp.where(source == 2, a_sac, base)
@@ -184,9 +249,13 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
     return jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None)))
 
 
-def collect(cfg: CollectConfig, log: Callable[[str], None] = print) -> TrajectoryDataset:
-    """Run the plan in batches and assemble the dataset (not yet saved)."""
-    env = CupPlacementEnv(cfg.env)
+def collect(cfg: CollectConfig, log: Callable[[str], None] = print,
+            rollout: Callable[..., dict[str, jax.Array]] | None = None) -> TrajectoryDataset:
+    """Run the plan in batches and assemble the dataset (not yet saved).
+
+    ``rollout`` may be passed in (from :func:`make_rollout` for ``cfg.env``) to reuse
+    a compiled program, e.g. across tests; it must match the config's SAC setting.
+    """
     plan = make_plan(cfg)
     sac_policy, sac_params, sac_info = None, None, {}
     if cfg.frac_sac > 0:
@@ -195,7 +264,8 @@ def collect(cfg: CollectConfig, log: Callable[[str], None] = print) -> Trajector
         sac_policy, sac_params, sac_conf = load_policy(cfg.sac_run)
         sac_info = {"run_dir": str(cfg.sac_run), "deterministic": cfg.sac_deterministic,
                     "config": _jsonable(sac_conf)}
-    rollout = make_rollout(env, sac_policy, cfg.sac_deterministic)
+    if rollout is None:
+        rollout = make_rollout(CupPlacementEnv(cfg.env), sac_policy, cfg.sac_deterministic)
     n, b = cfg.n_trajectories, min(cfg.batch_size, cfg.n_trajectories)
     keys = np.stack([np.asarray(jax.random.PRNGKey(int(s))) for s in plan.seeds])
     chunks: list[dict[str, np.ndarray]] = []
@@ -223,6 +293,8 @@ def collect(cfg: CollectConfig, log: Callable[[str], None] = print) -> Trajector
                          "noise": cfg.scripted_noise, "rho": cfg.scripted_rho},
             "sac": {"kind": "train.sac policy + AR(1) noise", "noise": cfg.sac_noise,
                     "rho": cfg.sac_rho, **sac_info},
+            "push": {"kind": "train.collect.PushController + AR(1) noise",
+                     "noise": cfg.push_noise, "rho": cfg.push_rho},
         },
         "env_config": to_dict(cfg.env),
         "collection": to_dict(cfg),
@@ -248,7 +320,8 @@ def summarize(ds: TrajectoryDataset) -> dict[str, Any]:
     src = np.asarray(ds.policy_sources)
     for name in sorted(set(src.tolist())):
         m = src == name
-        lifted = (a["cup_pos"][m, :, 2] - a["cup_pos"][m, :1, 2]).max(axis=1) > 0.02
+        # from step 5: skips a settling bounce some resets show (reported to the env)
+        lifted = (a["cup_pos"][m, 5:, 2] - a["cup_pos"][m, :1, 2]).max(axis=1) > 0.02
         moved = np.linalg.norm(a["cup_pos"][m, -1, :2] - a["cup_pos"][m, 0, :2], axis=-1) > 0.02
         out[name] = {
             "n": int(m.sum()),

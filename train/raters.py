@@ -57,9 +57,10 @@ class ScoreConfig:
     jerk_scale: float = 10.0    # m/s^3 that counts as one unit of jerk
     jerk_cap: float = 3.0       # one physics glitch must not dominate a trajectory
     min_distance: float = 0.05  # m; floor on the start-goal distance used to normalise
+    max_regress: float = 2.0    # progress counts cup-goal distance up to this x the start's
     control_dt: float = 0.1     # s; used only if the dataset's env_config lacks it
     likert_lo: float = -0.5     # score that maps to Likert 1 (clearly robotic)
-    likert_hi: float = 2.0      # score that maps to Likert 5 (clearly human-like)
+    likert_hi: float = 1.5      # score that maps to Likert 5 (clearly human-like)
 
 
 TERMS = ("progress", "placed", "upright", "knocked", "lying", "dragged", "detour", "travel",
@@ -89,7 +90,10 @@ def step_terms(arrays: Mapping[str, np.ndarray], cfg: ScoreConfig = ScoreConfig(
 
     dist = np.linalg.norm(cup[..., :2] - goal[:, None, :2], axis=-1)       # [N, T+1]
     d0 = np.maximum(dist[:, :1], cfg.min_distance)                           # [N, 1]
-    progress = (dist[:, :-1] - dist[:, 1:]) / d0
+    # Distances beyond max_regress x d0 count as d0 x max_regress: sending the cup far
+    # away is bad, but not ten times worse than knocking it over next to the goal.
+    capped = np.minimum(dist, cfg.max_regress * d0)
+    progress = (capped[:, :-1] - capped[:, 1:]) / d0
     step_xy = np.linalg.norm(np.diff(cup[..., :2], axis=1), axis=-1)         # [N, T]
     down = up_z < cfg.knocked_cos                                            # [N, T+1]
     upright_step = ~down[:, :-1] & ~down[:, 1:]
@@ -220,7 +224,7 @@ def default_pool(control_dt: float = 0.1) -> tuple[RaterParams, ...]:
         RaterParams("r06", beta=5.0, gamma=myopic, eps=0.1, tie_threshold=0.1,
                     likert_noise=0.6),
         RaterParams("r07", beta=10.0, eps=0.05, tie_threshold=0.3, likert_noise=0.5),
-        RaterParams("r08", beta=10.0, eps=0.05, skip_threshold=-0.3, tie_threshold=0.05,
+        RaterParams("r08", beta=10.0, eps=0.05, skip_threshold=-2.5, tie_threshold=0.05,
                     likert_noise=0.5),
         RaterParams("r09", beta=2.0, eps=0.25, tie_threshold=0.0, likert_bias=0.5,
                     likert_noise=1.0),
@@ -453,3 +457,44 @@ def expected_agreement(scores: Scores, pairs: Sequence[Pair], pool: Sequence[Rat
     return {"ceiling": num / den if den else float("nan"),
             "strict_frac": den / (len(pool) * len(pairs)) if len(pairs) else float("nan"),
             "per_rater": per_rater}
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def arrays_from_rollout(traj: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Adapt ``mjx_stretch.rollout.rollout`` output (``features/...``, ``metrics/...``)
+    to the dataset layout the score reads (``cup_pos`` ..., ``goal_pos [N, 3]``)."""
+    if "cup_pos" in traj:  # already dataset-shaped
+        return {k: np.asarray(v) for k, v in traj.items()}
+    out = {k: np.asarray(traj[f"features/{k}"]) for k in ("cup_pos", "cup_up", "gripper_pos")}
+    goal = np.asarray(traj["features/goal_pos"])
+    out["goal_pos"] = goal[:, 0] if goal.ndim == 3 else goal
+    out["success"] = np.asarray(traj["metrics/success"])
+    out["actions"] = np.asarray(traj["actions"])
+    return out
+
+
+def likert_summary(traj: Mapping[str, Any], control_dt: float,
+                   pool: Sequence[RaterParams] | None = None, seed: int = 0,
+                   ratings_per_traj: int = 3, cfg: ScoreConfig = ScoreConfig()
+                   ) -> dict[str, Any]:
+    """Simulated humanness ratings of a batch of rollouts, for the paper's Table II.
+
+    ``traj`` is a rollout (``mjx_stretch.rollout``) or dataset-shaped arrays. Each
+    trajectory is rated by ``ratings_per_traj`` distinct raters of ``pool`` (default
+    pool if None); returns mean and sd over all ratings (the paper reports these),
+    the per-trajectory means, and the noise-free scores.
+    """
+    arrays = arrays_from_rollout(traj)
+    n = arrays["cup_pos"].shape[0]
+    ids = [f"t{i:05d}" for i in range(n)]
+    pool = default_pool(control_dt) if pool is None else pool
+    scores = score_arrays(arrays, ids, cfg, control_dt)
+    ratings = rate_trajectories(scores, ids, pool, seed=seed,
+                                ratings_per_traj=ratings_per_traj, cfg=cfg)
+    values = np.asarray([r.rating for r in ratings], np.float64)
+    per_traj = values.reshape(n, ratings_per_traj).mean(axis=1)
+    return {"mean": float(values.mean()), "sd": float(values.std(ddof=1)) if len(values) > 1
+            else 0.0, "n_ratings": int(len(values)), "per_trajectory": per_traj.tolist(),
+            "scores": scores.total.tolist(), "ratings": ratings}
