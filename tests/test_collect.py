@@ -118,3 +118,27 @@ def test_cli_refuses_bad_configs(tmp_path: Path, capsys) -> None:
     (tmp_path / "ds" / "manifest.json").write_text("{}")
     assert collect_main([f"--out={tmp_path / 'ds'}"]) == 2
     assert "already holds a dataset" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sac_source_uses_the_policy_with_its_params() -> None:
+    """The SAC branch: the policy's action (params are data) plus the trajectory's noise."""
+    env = CupPlacementEnv(EnvConfig(episode_length=3))
+    calls = []
+
+    def fake_policy(params, obs, rng, deterministic):
+        calls.append(deterministic)
+        return jp.tanh(params * jp.ones(6)) + 0.0 * obs[:6]
+
+    rollout = make_rollout(env, fake_policy, sac_deterministic=True)
+    keys = jp.stack([jax.random.PRNGKey(i) for i in range(3)])
+    src = jp.asarray([SOURCES.index("sac"), SOURCES.index("sac"), SOURCES.index("scripted")])
+    std = jp.asarray([0.0, 0.3, 0.0], jp.float32)
+    out = rollout(keys, src, std, jp.zeros(3, jp.float32), jp.float32(0.5))
+    a = np.asarray(out["actions"])
+    np.testing.assert_allclose(a[0], np.tanh(0.5), atol=1e-6)      # exactly the policy
+    assert np.abs(a[1] - np.tanh(0.5)).max() > 0.01                 # policy + noise
+    assert np.abs(a[2] - np.tanh(0.5)).max() > 0.01                 # scripted, not SAC
+    out2 = rollout(keys, src, std, jp.zeros(3, jp.float32), jp.float32(-0.5))
+    np.testing.assert_allclose(np.asarray(out2["actions"])[0], np.tanh(-0.5), atol=1e-6)
+    assert calls and all(calls)  # traced once, deterministic as configured
