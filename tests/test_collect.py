@@ -118,6 +118,7 @@ def test_cli_refuses_bad_configs(tmp_path: Path, capsys) -> None:
     (tmp_path / "ds" / "manifest.json").write_text("{}")
     assert collect_main([f"--out={tmp_path / 'ds'}"]) == 2
     assert "already holds a dataset" in capsys.readouterr().err
+    assert collect_main([f"--out={tmp_path / 'ds'}", "--skip_existing=true"]) == 0
 
 
 @pytest.mark.slow

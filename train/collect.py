@@ -72,6 +72,7 @@ class CollectConfig:
     push_noise: tuple[float, float] = (0.0, 0.1)
     push_rho: tuple[float, float] = (0.0, 0.95)
     overwrite: bool = False
+    skip_existing: bool = False       # an existing dataset at --out is kept (exit 0)
     env: EnvConfig = EnvConfig()
 
     def __post_init__(self) -> None:
@@ -340,6 +341,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"train.collect: {e}", file=sys.stderr)
         return 2
     out = Path(cfg.out)
+    if (out / "manifest.json").exists() and cfg.skip_existing and not cfg.overwrite:
+        print(f"train.collect: {out} already holds a dataset; kept (--skip_existing)")
+        return 0
     if (out / "manifest.json").exists() and not cfg.overwrite:
         print(f"train.collect: {out} already holds a dataset (labels may refer to it); "
               f"pass --overwrite=true to replace its trajectories", file=sys.stderr)

@@ -59,6 +59,7 @@ class LabelSimConfig:
     pool: str = "default"       # "default", "oracle", or a JSON file of RaterParams
     out: str = ""               # label file; default <dataset>/labels/sim_s<seed>.jsonl
     overwrite: bool = False
+    skip_existing: bool = False # an existing label file is kept (nothing relabelled)
     score: ScoreConfig = ScoreConfig()
 
     def __post_init__(self) -> None:
@@ -83,6 +84,10 @@ def _pool(spec: str, control_dt: float) -> tuple[RaterParams, ...]:
 def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Label the dataset as configured; returns the summary that is also saved."""
     root = Path(cfg.dataset)
+    out = Path(cfg.out) if cfg.out else root / "labels" / f"sim_s{cfg.seed}.jsonl"
+    if out.exists() and cfg.skip_existing and not cfg.overwrite:
+        log(f"label_sim: {out} exists; kept (--skip_existing)")
+        return {"label_file": str(out), "skipped": True}
     ds = load_dataset(root)
     if (root / "pairs.json").exists():
         pairs = load_pairs(root)
@@ -100,7 +105,6 @@ def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, An
     scores = score_dataset(ds, cfg.score)
     labels = label_pairs(scores, pairs, pool, seed=cfg.seed, labels_per_pair=cfg.labels_per_pair)
 
-    out = Path(cfg.out) if cfg.out else root / "labels" / f"sim_s{cfg.seed}.jsonl"
     if out.exists() and not cfg.overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite=true to replace it (or --seed=...)")
     # Written beside the target and renamed over it: an old file is replaced whole or
