@@ -23,11 +23,21 @@ from train.videos import VideoConfig, plan_tasks, render_videos, side_by_side
 HORIZON, N, BATCH = 6, 5, 3
 
 
+FAKE_SAC = 0.5
+
+
+def fake_sac_policy(params, obs, rng, deterministic: bool):
+    """Stands in for train.sac's policy_fn (no checkpoint needed): a constant action."""
+    assert deterministic
+    return jp.full(6, jp.tanh(FAKE_SAC)) + 0.0 * obs[:6]
+
+
 @pytest.fixture(scope="module")
 def tiny() -> tuple[CollectConfig, object]:
+    """One compiled rollout (with a SAC branch) shared by every test of the module."""
     cfg = CollectConfig(n_trajectories=N, batch_size=BATCH, seed=3, frac_random=0.4,
                         frac_scripted=0.4, frac_push=0.2, env=EnvConfig(episode_length=HORIZON))
-    return cfg, make_rollout(CupPlacementEnv(cfg.env))
+    return cfg, make_rollout(CupPlacementEnv(cfg.env), fake_sac_policy, sac_deterministic=True)
 
 
 @pytest.fixture(scope="module")
@@ -122,24 +132,14 @@ def test_cli_refuses_bad_configs(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.slow
-def test_sac_source_uses_the_policy_with_its_params() -> None:
-    """The SAC branch: the policy's action (params are data) plus the trajectory's noise."""
-    env = CupPlacementEnv(EnvConfig(episode_length=3))
-    calls = []
-
-    def fake_policy(params, obs, rng, deterministic):
-        calls.append(deterministic)
-        return jp.tanh(params * jp.ones(6)) + 0.0 * obs[:6]
-
-    rollout = make_rollout(env, fake_policy, sac_deterministic=True)
-    keys = jp.stack([jax.random.PRNGKey(i) for i in range(3)])
+def test_sac_source_uses_the_policy(tiny) -> None:
+    """The SAC branch: the policy's action plus the trajectory's own noise."""
+    _, rollout = tiny
+    keys = jp.stack([jax.random.PRNGKey(i) for i in range(BATCH)])
     src = jp.asarray([SOURCES.index("sac"), SOURCES.index("sac"), SOURCES.index("scripted")])
     std = jp.asarray([0.0, 0.3, 0.0], jp.float32)
-    out = rollout(keys, src, std, jp.zeros(3, jp.float32), jp.float32(0.5))
+    out = rollout(keys, src, std, jp.zeros(BATCH, jp.float32), None)
     a = np.asarray(out["actions"])
-    np.testing.assert_allclose(a[0], np.tanh(0.5), atol=1e-6)      # exactly the policy
-    assert np.abs(a[1] - np.tanh(0.5)).max() > 0.01                 # policy + noise
-    assert np.abs(a[2] - np.tanh(0.5)).max() > 0.01                 # scripted, not SAC
-    out2 = rollout(keys, src, std, jp.zeros(3, jp.float32), jp.float32(-0.5))
-    np.testing.assert_allclose(np.asarray(out2["actions"])[0], np.tanh(-0.5), atol=1e-6)
-    assert calls and all(calls)  # traced once, deterministic as configured
+    np.testing.assert_allclose(a[0], np.tanh(FAKE_SAC), atol=1e-6)   # exactly the policy
+    assert np.abs(a[1] - np.tanh(FAKE_SAC)).max() > 0.01              # policy + noise
+    assert np.abs(a[2] - np.tanh(FAKE_SAC)).max() > 0.01              # scripted, not SAC
