@@ -180,8 +180,8 @@ class CupPlacementEnv(Env):
         self._grasp_site = m.site("grasp").id
         self._cup_body = m.body("cup").id
         self._gripper_body = m.body("wrist").id
-        self._cup_half_height = float(m.geom("cup_floor").size[1])
-        self._cup_radius = float(m.geom("cup_floor").size[0])
+        self._cup_half_height = float(m.geom("cup_shell").size[1])
+        self._cup_radius = float(m.geom("cup_shell").size[0])
         # Each finger touches the cup through two stacked capsules (two contact
         # heights stop a held cup from pivoting about a single contact line).
         self._finger_geoms = tuple(

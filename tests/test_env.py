@@ -217,3 +217,16 @@ def test_bad_configuration_refused(env):
     assert cfg.episode_length == 50 and cfg.reward.goal == 5.0
     with pytest.raises(ValueError, match="n_episodes"):
         make_rollout_fn(env, lambda s, k: jp.zeros(6), 0)(jax.random.PRNGKey(0))
+
+
+def test_fresh_cups_stay_on_the_floor(env):
+    """Regression: MJX's plane-cylinder contact launched upright cups at some yaws."""
+
+    @jax.jit
+    def first_step_heights(keys):
+        s = jax.vmap(env.reset)(keys)
+        s1 = jax.vmap(env.step)(s, jp.zeros((keys.shape[0], 6)))
+        return s1.pipeline_state.qpos[:, 10]
+
+    z = np.asarray(first_step_heights(jax.random.split(jax.random.PRNGKey(0), 32)))
+    assert np.all(np.abs(z - 0.05) < 2e-3), z

@@ -3,12 +3,12 @@
   that MJX collides it quickly.  Numbers and simplifications: ../MODEL.md.
 
   Collision layers (contype / conaffinity bits):
-    1  floor            <-> cup_floor (the cup's cylinder: rests, slides and tips)
+    1  floor            <-> cup_floor (the cup's 16-sided prism: rests, slides, tips)
     2  robot pushers    <-> cup_touch (the cup's capsule: fingers, palm, arm, base)
   Nothing else collides: robot links never touch each other or the floor (joint
   limits keep them apart), which keeps the contact count at 10
-  (3 cup-floor, one each for 7 capsule pairs).
-  Every collision pair is one MJX supports natively (plane-cylinder, capsule-capsule).
+  (up to 4 cup-floor, one each for 7 capsule pairs).
+  Every collision pair is one MJX supports natively (plane-mesh, capsule-capsule).
 -->
 <mujoco model="stretch_re1_cup">
   <compiler angle="radian" autolimits="true"/>
@@ -44,6 +44,7 @@
     <material name="mast" rgba="0.85 0.85 0.87 1"/>
     <material name="cup" rgba="0.85 0.2 0.15 1"/>
     <material name="goal" rgba="0.1 0.35 0.95 1"/>
+    <mesh name="cup_hull" vertex="0.03500 0.00000 -0.050  0.03234 0.01339 -0.050  0.02475 0.02475 -0.050  0.01339 0.03234 -0.050  0.00000 0.03500 -0.050  -0.01339 0.03234 -0.050  -0.02475 0.02475 -0.050  -0.03234 0.01339 -0.050  -0.03500 0.00000 -0.050  -0.03234 -0.01339 -0.050  -0.02475 -0.02475 -0.050  -0.01339 -0.03234 -0.050  -0.00000 -0.03500 -0.050  0.01339 -0.03234 -0.050  0.02475 -0.02475 -0.050  0.03234 -0.01339 -0.050  0.03500 0.00000 0.050  0.03234 0.01339 0.050  0.02475 0.02475 0.050  0.01339 0.03234 0.050  0.00000 0.03500 0.050  -0.01339 0.03234 0.050  -0.02475 0.02475 0.050  -0.03234 0.01339 0.050  -0.03500 0.00000 0.050  -0.03234 -0.01339 0.050  -0.02475 -0.02475 0.050  -0.01339 -0.03234 0.050  -0.00000 -0.03500 0.050  0.01339 -0.03234 0.050  0.02475 -0.02475 0.050  0.03234 -0.01339 0.050"/>
   </asset>
 
   <worldbody>
@@ -150,15 +151,17 @@
       </body>
     </body>
 
-    <!-- The cup: 7 cm wide, 10 cm tall, 0.2 kg.  A cylinder for the floor (so it
-         stands, slides and tips like a cup) and a capsule of the same radius and
-         height for the robot (MJX has no cylinder-box or cylinder-capsule-free path
-         that is cheap; capsule-capsule is closed form). -->
+    <!-- The cup: 7 cm wide, 10 cm tall, 0.2 kg.  For the floor a 16-sided prism
+         (convex mesh: it stands, slides and tips like a cup; MJX's plane-cylinder
+         contact misplaces its points for an exactly upright cylinder at some yaws
+         and launches it), for the robot a capsule of the same radius and height
+         (capsule-capsule is closed form), drawn as a cylinder. -->
     <body name="cup" pos="0 -0.55 0.05">
       <freejoint name="cup"/>
       <inertial pos="0 0 -0.005" mass="0.2" diaginertia="0.00022 0.00022 0.00012"/>
-      <geom name="cup_floor" type="cylinder" size="0.035 0.05" contype="0" conaffinity="1"
-            friction="0.5 0.005 0.0001" material="cup"/>
+      <geom name="cup_floor" type="mesh" mesh="cup_hull" contype="0" conaffinity="1"
+            friction="0.5 0.005 0.0001" group="3" rgba="1 1 1 0.2"/>
+      <geom name="cup_shell" class="visual" type="cylinder" size="0.035 0.05" material="cup"/>
       <geom name="cup_touch" type="capsule" size="0.035 0.015" contype="0" conaffinity="2"
             friction="1.0 0.005 0.0001" group="3" rgba="1 1 1 0.2"/>
       <geom name="cup_rim" class="visual" type="cylinder" size="0.037 0.004" pos="0 0 0.046"
