@@ -245,6 +245,43 @@ def test_resume_without_saved_replay_refills(tmp_path):
     assert resumed.metrics["warm_steps"] == first_epoch["warm_steps"] == 64 - 16 + 1
 
 
+def test_init_from_other_run_and_trainer_checks(tiny_run, tmp_path):
+    """Fine-tuning starts from another run's learner (fresh counters and replay)."""
+    env, cfg, trainer, full_run, full = tiny_run
+    run = tmp_path / "finetune"
+    tuned = sac.train(env, cfg, run, trainer=trainer, verbose=False, init_from=full_run)
+    first = tuned.history[0]
+    assert first["step"] == 0
+    expected = trainer.evaluation(full.params, env.reward_params, cfg.eval_episodes,
+                                  seed=cfg.seed * 100_003 + 7919)
+    assert first["eval/return"] == pytest.approx(expected.mean_return, rel=1e-6)
+    assert tuned.env_steps == 1024
+    assert int(tuned.state.training.grad_steps) == int(full.state.training.grad_steps)
+    # An incompatible network is refused, naming the field.
+    bigger = dataclasses.replace(cfg, hidden_sizes=(32, 32))
+    with pytest.raises(rd.RunDirError, match="sac.hidden_sizes"):
+        sac.train(env, bigger, tmp_path / "bad", verbose=False, init_from=full_run)
+    # A trainer compiled for another setup is refused rather than silently used.
+    with pytest.raises(ValueError, match="batch_size"):
+        sac.train(env, dataclasses.replace(cfg, batch_size=16), trainer=trainer, verbose=False)
+    with pytest.raises(ValueError, match="env config differs"):
+        sac.train(PointMassEnv(PointMassConfig(speed=0.5)), cfg, trainer=trainer, verbose=False)
+
+
+def test_resume_before_first_checkpoint_starts_over(tiny_run, tmp_path):
+    env, cfg, trainer, _, full = tiny_run
+    run = tmp_path / "early"
+
+    def kill(step, record):
+        raise Killed
+
+    with pytest.raises(Killed):  # epoch 1 ends without a checkpoint (every 2 epochs)
+        sac.train(env, cfg, run, trainer=trainer, verbose=False, progress_fn=kill)
+    resumed = sac.train(env, cfg, run, resume=True, trainer=trainer, verbose=False)
+    leaves_close(resumed.params, full.params, rtol=1e-6, atol=1e-7)
+    assert [r["epoch"] for r in rd.read_metrics(run)] == [0, 1, 2, 3, 4]
+
+
 def test_nan_stops_with_diagnostic_and_keeps_last_good_checkpoint(tmp_path):
     # Rewards turn NaN after 100 steps of each env's life: epoch 2, training step 37.
     env = PointMassEnv(PointMassConfig(nan_reward_after=100))

@@ -327,7 +327,8 @@ class Checkpoints:
         self._mgr = ocp.CheckpointManager(
             self.path,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep,
+                max_to_keep=None if read_only else max_to_keep,
+                save_interval_steps=0 if read_only else 1,
                 enable_async_checkpointing=False,
                 read_only=read_only,
                 create=not read_only,

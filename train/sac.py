@@ -141,17 +141,15 @@ def cpu_preset() -> SACConfig:
 
 
 def gpu_preset() -> SACConfig:
-    """One H100, ~10 minutes: 1024 envs, 20M steps, replay ratio 8.
+    """One H100, ~10 minutes: 1024 envs, replay ratio 8 (8 x 1024 samples per 1024 new).
 
-    Sized so the env (~100k+ steps/s at 1k envs) and the 8 updates of 1024 samples
-    per batched step take similar time; a high replay ratio matters less than many
-    diverse envs for the cup task's sparse-ish success signal.
+    Sized so one batched env step and its 8 updates take similar time.
     """
     return SACConfig(
-        num_envs=1024, num_timesteps=20_000_000, batch_size=1024, grad_updates_per_step=8,
+        num_envs=1024, num_timesteps=12_000_000, batch_size=1024, grad_updates_per_step=8,
         learning_rate=3e-4, discounting=0.97, reward_scaling=1.0, min_replay_size=32_768,
         max_replay_size=2_097_152, hidden_sizes=(256, 256, 256), layer_norm=True,
-        num_evals=40, eval_episodes=1024, checkpoint_every=5,
+        num_evals=20, eval_episodes=512, checkpoint_every=5,
     )
 
 
@@ -338,6 +336,7 @@ class Trainer:
     epoch: Callable[[RunState, PyTree], tuple[RunState, dict[str, Any]]]
     evaluate: Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
     state_sharding: Any
+    abstract_state: RunState  # shapes, dtypes and shardings of a run's state
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -362,15 +361,40 @@ class Trainer:
         return dataclasses.replace(res, wall_s=time.perf_counter() - t0)
 
     def compiled(self, name: str, *args: Any) -> tuple[Any, float]:
-        """AOT-compiled ``name`` for these argument shapes, and seconds spent compiling."""
-        leaves = jax.tree.leaves(args)
-        sig = (name, jax.tree.structure(args),
-               tuple((tuple(np.shape(x)), str(jnp.result_type(x))) for x in leaves))
+        """AOT-compiled ``name`` for these argument shapes, and seconds spent compiling.
+
+        Arguments may be arrays or ``jax.ShapeDtypeStruct``s (see `precompile`).
+        """
+        sig = _signature(name, args)
         if sig not in self._compiled:
             t0 = time.perf_counter()
             self._compiled[sig] = getattr(self, name).lower(*args).compile()
             return self._compiled[sig], time.perf_counter() - t0
         return self._compiled[sig], 0.0
+
+    def precompile(self, reward_params: PyTree) -> float:
+        """Compile init, epoch and evaluation ahead of time; returns the seconds spent.
+
+        Compiling up front keeps compilation out of every epoch's steps/s.  (Compiling
+        the three in threads was tried: on a 2-core CPU it was 4x slower.)
+        """
+        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        ts = self.abstract_state.training
+        eval_params = (jax.ShapeDtypeStruct((), jnp.float32), (ts.normalizer, ts.policy_params))
+        jobs = [("init", (key, reward_params)),
+                ("epoch", (self.abstract_state, reward_params)),
+                ("evaluate", (eval_params, reward_params, key))]
+        return sum(self.compiled(name, *args)[1] for name, args in jobs)
+
+
+def _signature(name: str, args: Any) -> tuple:
+    """Memo key: the program and its arguments' tree structure, shapes and dtypes."""
+    def leaf(x: Any) -> tuple:
+        if hasattr(x, "shape") and hasattr(x, "dtype"):
+            return tuple(x.shape), str(x.dtype)
+        return tuple(np.shape(x)), str(jnp.result_type(x))
+
+    return name, jax.tree.structure(args), tuple(leaf(x) for x in jax.tree.leaves(args))
 
 
 def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
@@ -564,6 +588,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         evaluate=jax.jit(rollout, in_shardings=(replicated, replicated, replicated),
                          out_shardings=replicated),
         state_sharding=state_sharding,
+        abstract_state=jax.tree.map(
+            lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+            abstract, state_sharding),
     )
 
 
@@ -593,30 +620,93 @@ def policy_params(state: RunState) -> tuple[Any, Any]:
     return state.training.normalizer, state.training.policy_params
 
 
+def _nonempty(tree: PyTree) -> list[Any]:
+    """Leaves with data: orbax refuses zero-size arrays (MJX Data has some)."""
+    return [x for x in jax.tree.leaves(tree) if x.size]
+
+
+def _fill_nonempty(template: PyTree, saved: list[Any]) -> PyTree:
+    """Inverse of `_nonempty`: saved leaves back into ``template``'s structure."""
+    it = iter(saved)
+    leaves = [next(it) if x.size else x for x in jax.tree.leaves(template)]
+    return jax.tree.unflatten(jax.tree.structure(template), leaves)
+
+
 def _checkpoint_items(state: RunState, with_replay: bool) -> dict[str, Any]:
     items = {
         "policy": {"normalizer": state.training.normalizer,
                    "policy_params": state.training.policy_params},
-        "train": {"training": jax.tree.leaves(state.training), "key": state.key},
+        "train": {"training": _nonempty(state.training), "key": state.key},
     }
     if with_replay:
-        items["rollout"] = {"env_state": jax.tree.leaves(state.env_state),
-                            "replay": jax.tree.leaves(state.replay)}
+        items["rollout"] = {"env_state": _nonempty(state.env_state),
+                            "replay": _nonempty(state.replay)}
     return items
 
 
 def _restore_state(ckpts: rd.Checkpoints, state: RunState, with_replay: bool) -> RunState:
     restored = ckpts.restore(None, _checkpoint_items(state, with_replay))
-    tdef = jax.tree.structure(state.training)
-    training = jax.tree.unflatten(tdef, restored["train"]["training"])
-    out = state.replace(training=training, key=restored["train"]["key"])
+    out = state.replace(training=_fill_nonempty(state.training, restored["train"]["training"]),
+                        key=restored["train"]["key"])
     if with_replay:
         out = out.replace(
-            env_state=jax.tree.unflatten(jax.tree.structure(state.env_state),
-                                         restored["rollout"]["env_state"]),
-            replay=jax.tree.unflatten(jax.tree.structure(state.replay),
-                                      restored["rollout"]["replay"]))
+            env_state=_fill_nonempty(state.env_state, restored["rollout"]["env_state"]),
+            replay=_fill_nonempty(state.replay, restored["rollout"]["replay"]))
     return out
+
+
+def _check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
+    """A reused trainer must have been built for this env class/config and SAC config.
+
+    Its compiled programs close over its own env (rebinding only reward params), so a
+    different env config or reward function class would silently train the wrong task.
+    """
+    resolved = dataclasses.replace(
+        config, episode_length=ev.resolve_episode_length(env, config.episode_length))
+    problems = []
+    if resolved != trainer.config:
+        diffs = rd.config_differences({"sac": dataclasses.asdict(trainer.config)},
+                                      {"sac": dataclasses.asdict(resolved)}, ["sac"])
+        problems.append("config differs: " + "; ".join(diffs))
+    if type(env) is not type(trainer.env):
+        problems.append(f"env is a {type(env).__name__}, trainer's a {type(trainer.env).__name__}")
+    elif getattr(env, "config", None) != getattr(trainer.env, "config", None):
+        problems.append("env config differs")
+    if type(getattr(env, "reward_fn", None)) is not type(getattr(trainer.env, "reward_fn", None)):
+        problems.append("reward function class differs")
+    if problems:
+        raise ValueError("the trainer was built for another setup: " + "; ".join(problems))
+
+
+_NETWORK_FIELDS = ("hidden_sizes", "layer_norm", "normalize_observations")
+
+
+def _check_init_from(source: Path, cfg: SACConfig, env: Any) -> None:
+    """Refuse (before compiling anything) a source run whose networks do not fit."""
+    desc = rd.read_config(source)
+    problems = [f"{k}: {source} has {desc.get(k)}, this env {getattr(env, k)}"
+                for k in ("observation_size", "action_size") if desc.get(k) != getattr(env, k)]
+    theirs = desc.get("sac", {})
+    for f in _NETWORK_FIELDS:
+        mine = getattr(cfg, f)
+        other = tuple(theirs.get(f, ())) if isinstance(mine, tuple) else theirs.get(f)
+        if other != mine:
+            problems.append(f"sac.{f}: {source} has {theirs.get(f)!r}, this run {mine!r}")
+    if problems:
+        raise rd.RunDirError(f"cannot initialise from {source}: " + "; ".join(problems))
+
+
+def _init_from_run(state: RunState, source: Path) -> RunState:
+    """``state`` with the learner parameters of another run's latest checkpoint."""
+    ckpts = rd.Checkpoints(source, read_only=True)
+    restored = ckpts.restore(None, {"train": {"training": _nonempty(state.training),
+                                              "key": state.key}})["train"]
+    ckpts.close()
+    old = _fill_nonempty(state.training, restored["training"])
+    training = state.training.replace(
+        policy_params=old.policy_params, q_params=old.q_params,
+        target_q_params=old.target_q_params, log_alpha=old.log_alpha, normalizer=old.normalizer)
+    return state.replace(training=training)
 
 
 def _run_description(env: Any, config: SACConfig, extra: Mapping[str, Any] | None) -> dict:
@@ -689,19 +779,27 @@ def train(
     progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
     extra_config: Mapping[str, Any] | None = None,
     verbose: bool = True,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train SAC on ``env`` (its current reward params) and return the policy.
 
     With ``run_dir`` the run writes config.json, metrics.jsonl, reward_curve.png and
     checkpoints there.  ``resume=True`` continues from the latest checkpoint after
-    checking the config matches (`rd.ConfigMismatchError` names the differences).
-    ``trainer`` reuses compiled functions across calls (same env class/config).
-    ``progress_fn(step, record)`` is called after every epoch (and may raise to stop).
-    A non-finite loss raises `NonFiniteError` before anything is saved for that epoch.
+    checking the config matches (`rd.ConfigMismatchError` names the differences); a
+    run killed before its first checkpoint starts over.  ``trainer`` reuses compiled
+    functions across calls (same env class and config; new reward params are fine).
+    ``init_from`` (another run directory) starts a new run from that run's policy,
+    Q functions, alpha and normaliser (fresh optimisers, counters and replay): the
+    fine-tuning used by RLHF.  ``progress_fn(step, record)`` is called after every
+    epoch (and may raise to stop).  A non-finite loss raises `NonFiniteError` before
+    anything is saved for that epoch.
     """
     t_start = time.perf_counter()
     trainer = trainer or make_trainer(env, config)
     cfg = trainer.config
+    _check_trainer_fits(trainer, env, config)
+    if init_from is not None and not resume:
+        _check_init_from(Path(init_from), cfg, env)
     reward_params = ev.reward_params_of(env)
     run_path = Path(run_dir) if run_dir is not None else None
     description = _run_description(env, cfg, extra_config)
@@ -718,7 +816,8 @@ def train(
     elif resume:
         raise ValueError("resume=True needs a run_dir")
 
-    init_fn, init_compile = trainer.compiled("init", jax.random.PRNGKey(cfg.seed), reward_params)
+    compile_s = trainer.precompile(reward_params)
+    init_fn, _ = trainer.compiled("init", jax.random.PRNGKey(cfg.seed), reward_params)
     state = init_fn(jax.random.PRNGKey(cfg.seed), reward_params)
     history: list[dict[str, Any]] = []
     wall_offset = 0.0
@@ -726,8 +825,15 @@ def train(
     if resume:
         assert ckpts is not None and run_path is not None
         last_ckpt = ckpts.latest_step()
-        if last_ckpt is None:
-            raise rd.CheckpointError(f"nothing to resume: no checkpoint in {ckpts.path}")
+        if last_ckpt is None:  # killed before its first checkpoint: start over
+            rd.truncate_metrics(run_path, -1)
+            resume = False
+            if verbose:
+                print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
+    if init_from is not None and not resume:
+        state = _init_from_run(state, Path(init_from))
+    if resume:
+        assert ckpts is not None and run_path is not None
         state = _restore_state(ckpts, state, cfg.checkpoint_replay)
         history = rd.truncate_metrics(run_path, int(state.training.env_steps))
         wall_offset = max((r.get("walltime", 0.0) for r in history), default=0.0)
@@ -735,12 +841,12 @@ def train(
             print(f"[sac] resumed {run_path} at step {int(state.training.env_steps):,} "
                   f"(epoch {int(state.training.epoch)})", flush=True)
 
-    epoch_fn, epoch_compile = trainer.compiled("epoch", state, reward_params)
+    epoch_fn, _ = trainer.compiled("epoch", state, reward_params)
     start_epoch = int(state.training.epoch)
     if start_epoch == 0 and not resume:
         rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0)}
         rec["walltime"] = time.perf_counter() - t_start
-        rec["time/compile_s"] = init_compile + epoch_compile
+        rec["time/compile_s"] = compile_s
         history.append(rec)
         if run_path is not None:
             rd.append_metrics(run_path, rec)
@@ -749,46 +855,48 @@ def train(
     loop_start = time.perf_counter()
     epochs_done = 0
     record: dict[str, Any] = history[-1] if history else {}
-    for epoch in range(start_epoch, trainer.num_epochs):
-        start_step = int(state.training.env_steps)
-        t0 = time.perf_counter()
-        state, m = epoch_fn(state, reward_params)
-        m = jax.device_get(m)
-        epoch_s = time.perf_counter() - t0
-        msg = _nonfinite_message(m, epoch, start_step, trainer, last_ckpt, run_path)
-        if msg is not None:
+    try:
+        for epoch in range(start_epoch, trainer.num_epochs):
+            start_step = int(state.training.env_steps)
+            t0 = time.perf_counter()
+            state, m = epoch_fn(state, reward_params)
+            m = jax.device_get(m)
+            epoch_s = time.perf_counter() - t0
+            msg = _nonfinite_message(m, epoch, start_step, trainer, last_ckpt, run_path)
+            if msg is not None:
+                if run_path is not None:
+                    rd.append_metrics(run_path, {"event": "non_finite", "step": start_step,
+                                                 "epoch": epoch + 1, "message": msg})
+                raise NonFiniteError(msg)
+            step = int(state.training.env_steps)
+            record = {"step": step, "epoch": epoch + 1, **_epoch_record(m),
+                      "train/sps": (step - start_step) / epoch_s, "time/epoch_s": epoch_s,
+                      "grad_steps": int(state.training.grad_steps)}
+            t_eval = time.perf_counter()
+            record.update(_eval_record(trainer, state, reward_params, epoch + 1))
+            record["time/eval_s"] = time.perf_counter() - t_eval
+            if run_path is not None and ckpts is not None:
+                if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == trainer.num_epochs:
+                    ckpts.save(step, _checkpoint_items(state, cfg.checkpoint_replay))
+                    last_ckpt = step
+                    record["checkpoint"] = step
+            record["walltime"] = wall_offset + time.perf_counter() - t_start
+            history.append(record)
             if run_path is not None:
-                rd.append_metrics(run_path, {"event": "non_finite", "step": start_step,
-                                             "epoch": epoch + 1, "message": msg})
-            raise NonFiniteError(msg)
-        step = int(state.training.env_steps)
-        record = {"step": step, "epoch": epoch + 1, **_epoch_record(m),
-                  "train/sps": (step - start_step) / epoch_s, "time/epoch_s": epoch_s,
-                  "grad_steps": int(state.training.grad_steps)}
-        t_eval = time.perf_counter()
-        record.update(_eval_record(trainer, state, reward_params, epoch + 1))
-        record["time/eval_s"] = time.perf_counter() - t_eval
-        if run_path is not None and ckpts is not None:
-            if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == trainer.num_epochs:
-                ckpts.save(step, _checkpoint_items(state, cfg.checkpoint_replay))
-                last_ckpt = step
-                record["checkpoint"] = step
-        record["walltime"] = wall_offset + time.perf_counter() - t_start
-        history.append(record)
-        if run_path is not None:
-            rd.append_metrics(run_path, record)
-            rd.plot_curves(run_path, history)
-        epochs_done += 1
-        if verbose:
-            per_epoch = (time.perf_counter() - loop_start) / epochs_done
-            print(rd.progress_line(step, total, record["train/sps"],
-                                   record["walltime"], per_epoch * (trainer.num_epochs - epoch - 1),
-                                   record.get("eval/return"), record.get("eval/success")),
-                  flush=True)
-        if progress_fn is not None:
-            progress_fn(step, record)
-    if ckpts is not None:
-        ckpts.close()
+                rd.append_metrics(run_path, record)
+                rd.plot_curves(run_path, history)
+            epochs_done += 1
+            if verbose:
+                eta = (time.perf_counter() - loop_start) / epochs_done * (
+                    trainer.num_epochs - epoch - 1)
+                print(rd.progress_line(step, total, record["train/sps"], record["walltime"], eta,
+                                       record.get("eval/return"), record.get("eval/success")),
+                      flush=True)
+            if progress_fn is not None:
+                progress_fn(step, record)
+    finally:  # also on NaN, kills via progress_fn, and errors: release orbax's threads
+        if ckpts is not None:
+            ckpts.close()
     return TrainResult(
         policy_fn=trainer.policy_fn, params=policy_params(state), config=cfg,
         env_steps=int(state.training.env_steps), metrics=record, history=history,
@@ -821,8 +929,10 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> tuple[PolicyFn,
         raise
     except Exception as e:
         raise rd.CheckpointError(f"cannot open checkpoints of {run_dir}: {e}") from e
-    restored = ckpts.restore(step, {"policy": target})["policy"]
-    ckpts.close()
+    try:
+        restored = ckpts.restore(step, {"policy": target})["policy"]
+    finally:
+        ckpts.close()
     params = (restored["normalizer"], restored["policy_params"])
     finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(params)
                  if np.issubdtype(np.asarray(x).dtype, np.floating))
