@@ -12,7 +12,8 @@ replaces the driver, PureJaxRL style:
   'data'; env states, replay storage and sampled minibatches are sharded on their
   env/batch axis, parameters and optimiser states are replicated, and XLA inserts
   the gradient all-reduce.  The same program runs on 1 CPU, 1 GPU or N devices, and
-  its result does not depend on the device count (see `EnvMajorReplay`).
+  its result does not depend on the device count, up to the order of float sums
+  (see `EnvMajorReplay`).
 * Reward-params protocol (docs/INTERFACES.md): every jitted function takes
   ``reward_params`` as an argument and rebinds the env inside the trace, so a new
   reward (a retrained preference model) reuses the compiled program.
@@ -51,10 +52,6 @@ from train import run_dir as rd
 PyTree = Any
 Transition = brax_types.Transition
 PolicyFn = Callable[[PyTree, jax.Array, jax.Array, bool], jax.Array]
-
-# Loss/data streams checked for non-finite values every training step.
-_WATCHED = ("critic_loss", "actor_loss", "alpha_loss", "reward", "observation")
-
 
 # --------------------------------------------------------------------------------------
 # Config
