@@ -278,7 +278,9 @@ class CupPlacementEnv(Env):
                                                        neginf=0.0))
         terms = {k: jp.where(unstable, 0.0, v) for k, v in terms.items()}
         done = jp.maximum(state.done, unstable.astype(jp.float32))
-        metrics = self._metrics(feats, unstable.astype(jp.float32), terms, reward)
+        # Keep keys a wrapper added (brax's evaluator adds 'reward'), update ours.
+        metrics = {**state.metrics, **self._metrics(feats, unstable.astype(jp.float32),
+                                                    terms, reward)}
         return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                              metrics=metrics)
 

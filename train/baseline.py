@@ -70,10 +70,18 @@ def parse_args(argv: Sequence[str]) -> tuple[BaselineConfig, dict[str, str]]:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Train, evaluate, write eval.json; returns its contents."""
     cfg, extra = parse_args(sys.argv[1:] if argv is None else argv)
-    env = CupPlacementEnv(cfg.env)
     resume = extra.get("resume")
-    run = Path(resume) if resume else rd.new_run_dir(extra.get("run_root", "runs"),
-                                                     f"baseline-{extra['preset']}")
+    run_path = Path(resume) if resume else rd.new_run_dir(extra.get("run_root", "runs"),
+                                                          f"baseline-{extra['preset']}")
+    return run(cfg, run_path, preset=extra["preset"], resume=bool(resume))
+
+
+def run(cfg: BaselineConfig, run: Path, preset: str = "cpu",
+        resume: bool = False) -> dict[str, Any]:
+    """Train into ``run`` (continuing it if ``resume``), evaluate, write eval.json."""
+    env = CupPlacementEnv(cfg.env)
+    run = Path(run)
+    extra = {"preset": preset}
     print(f"[baseline] run directory {run}", flush=True)
     trainer = sac.make_trainer(env, cfg.sac)
     t0 = time.perf_counter()
