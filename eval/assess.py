@@ -1,9 +1,15 @@
 """Assess a trained policy the way the paper did, and with the measures it lacked.
 
-For one SAC run directory: task success over N episodes (jitted batch evaluation,
-Wilson 95% interval), "humanness" on the 1-5 scale from the simulated rater pool (the
-paper's Table II; 23-24 people there), the raters' noise-free score, and the behaviour
-measures of `eval.behaviour` (tilt, lifted or slid, path, jerk, time to place).
+For one SAC run directory (or the scripted controller): task success over N fresh
+episodes with a Wilson 95% interval (and over the paper's first 20), "humanness" on
+the 1-5 scale from the simulated rater pool (the paper's Table II; 23-24 people
+there), the raters' noise-free score, and the behaviour measures of `eval.behaviour`
+(tilt, lifted or slid, path, jerk, time to place).
+
+Everything comes from one jitted batch rollout per policy: the deterministic policy,
+no added noise, recorded in the dataset layout (`train.collect.make_rollout`).  An
+`Assessor` keeps that compiled rollout, so every policy with the same network shape
+(the baseline and all RLHF policies) is assessed by one program.
 """
 
 from __future__ import annotations
@@ -15,39 +21,85 @@ from typing import Any
 import numpy as np
 
 from eval.behaviour import episode_measures, summarise_measures
+from eval.stats import wilson_interval
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class AssessConfig:
-    n_episodes: int = 1000  # success rate
-    n_behaviour: int = 200  # rollouts scored for humanness and behaviour
+    n_episodes: int = 1000  # success rate and behaviour
+    n_trials: int = 20  # the paper's evaluation: the first 20 of them
     n_rated: int = 24  # ratings per policy, as the paper's ~24 people
     seed: int = 12345  # fresh episodes, distinct from training seeds
-    video_episodes: int = 4
+    batch_size: int = 500  # episodes per compiled call (memory only)
 
     def __post_init__(self) -> None:
-        if min(self.n_episodes, self.n_behaviour, self.n_rated) < 1:
-            raise ValueError("AssessConfig: n_episodes, n_behaviour and n_rated must be >= 1")
-        if self.n_rated > self.n_behaviour:
-            raise ValueError("AssessConfig: n_rated must not exceed n_behaviour")
+        if min(self.n_episodes, self.n_trials, self.n_rated, self.batch_size) < 1:
+            raise ValueError("AssessConfig: every count must be >= 1")
+        if max(self.n_trials, self.n_rated) > self.n_episodes:
+            raise ValueError("AssessConfig: n_trials and n_rated must not exceed n_episodes")
 
 
-def behaviour_dataset(sac_run: str | Path | None, env_config: EnvConfig, n: int, seed: int,
-                      out: str | Path = "") -> Any:
-    """The policy's own noise-free rollouts in the dataset format (``None``: scripted)."""
-    from train.collect import CollectConfig, collect
+class Assessor:
+    """Assesses policies on one env config, reusing compiled rollouts across them."""
 
-    if sac_run is None:
-        fracs = {"frac_random": 0.0, "frac_scripted": 1.0, "frac_sac": 0.0, "frac_push": 0.0}
-        extra: dict[str, Any] = {"scripted_noise": (0.0, 0.0), "scripted_rho": (0.0, 0.0)}
-    else:
-        fracs = {"frac_random": 0.0, "frac_scripted": 0.0, "frac_sac": 1.0, "frac_push": 0.0}
-        extra = {"sac_run": str(sac_run), "sac_noise": (0.0, 0.0), "sac_rho": (0.0, 0.0),
-                 "sac_deterministic": True}
-    cfg = CollectConfig(out=str(out) or "behaviour", n_trajectories=n, seed=seed,
-                        batch_size=min(n, 500), env=env_config, **fracs, **extra)
-    return collect(cfg, log=lambda _: None)
+    def __init__(self, env_config: EnvConfig = EnvConfig(),
+                 config: AssessConfig = AssessConfig()) -> None:
+        self.env_config = env_config
+        self.config = config
+        self._rollouts: dict[Any, Any] = {}
+
+    def _collect_config(self, sac_run: str | Path | None) -> Any:
+        from train.collect import CollectConfig
+
+        c = self.config
+        common = dict(out="assess", n_trajectories=c.n_episodes, seed=c.seed,
+                      batch_size=min(c.n_episodes, c.batch_size), env=self.env_config)
+        if sac_run is None:
+            return CollectConfig(frac_random=0.0, frac_scripted=1.0, frac_sac=0.0,
+                                 frac_push=0.0, scripted_noise=(0.0, 0.0),
+                                 scripted_rho=(0.0, 0.0), **common)
+        return CollectConfig(frac_random=0.0, frac_scripted=0.0, frac_sac=1.0, frac_push=0.0,
+                             sac_run=str(sac_run), sac_noise=(0.0, 0.0), sac_rho=(0.0, 0.0),
+                             sac_deterministic=True, **common)
+
+    def rollouts(self, sac_run: str | Path | None) -> Any:
+        """The policy's noise-free episodes as a dataset (``None``: scripted)."""
+        from train.collect import collect, make_rollout
+
+        key: Any = "scripted"
+        policy_fn = None
+        if sac_run is not None:
+            from train.run_dir import read_config
+            from train.sac import load_policy
+
+            policy_fn, _, sac_cfg = load_policy(sac_run)
+            key = ("sac", tuple(sac_cfg.hidden_sizes), sac_cfg.layer_norm,
+                   sac_cfg.normalize_observations, read_config(sac_run).get(
+                       "observation_size"))
+        if key not in self._rollouts:
+            env = CupPlacementEnv(self.env_config)
+            self._rollouts[key] = make_rollout(env, policy_fn, sac_deterministic=True)
+        return collect(self._collect_config(sac_run), log=lambda _: None,
+                       rollout=self._rollouts[key])
+
+    def assess(self, sac_run: str | Path | None) -> tuple[dict[str, Any], Any]:
+        """(summary dict, the rollouts dataset) for one policy."""
+        c = self.config
+        ds = self.rollouts(sac_run)
+        final = np.asarray(ds.arrays["success"])[:, -1] > 0.5
+        k = int(final.sum())
+        out: dict[str, Any] = {
+            "policy": str(sac_run) if sac_run else "scripted",
+            "success": {"n_episodes": len(final), "successes": k,
+                        "success_rate": k / len(final),
+                        "success_ci95": list(wilson_interval(k, len(final)))},
+            "trials": {"n": c.n_trials, "successes": int(final[:c.n_trials].sum())},
+            "behaviour": summarise_measures(episode_measures(
+                ds.arrays, control_dt=float(self.env_config.control_dt))),
+            "humanness": humanness(ds, c.n_rated, c.seed),
+        }
+        return out, ds
 
 
 def humanness(ds: Any, n_rated: int, seed: int) -> dict[str, Any]:
@@ -69,31 +121,6 @@ def humanness(ds: Any, n_rated: int, seed: int) -> dict[str, Any]:
 
 
 def assess_policy(sac_run: str | Path | None, env_config: EnvConfig = EnvConfig(),
-                  config: AssessConfig = AssessConfig(),
-                  video_path: str | Path | None = None) -> dict[str, Any]:
-    """Success, humanness and behaviour of a SAC run (or of the scripted controller)."""
-    from eval.evaluate import evaluate_policy
-
-    out: dict[str, Any] = {"policy": str(sac_run) if sac_run else "scripted"}
-    if sac_run is not None:
-        from train.sac import load_policy
-
-        policy_fn, params, _ = load_policy(sac_run)
-        env = CupPlacementEnv(env_config)  # success does not depend on the reward
-        res = evaluate_policy(env, policy_fn, params, config.n_episodes, deterministic=True,
-                              seed=config.seed, video_path=video_path,
-                              video_episodes=config.video_episodes)
-        out["success"] = res.to_dict()
-    ds = behaviour_dataset(sac_run, env_config, config.n_behaviour, config.seed)
-    if sac_run is None:
-        final = np.asarray(ds.arrays["success"])[:, -1] > 0.5
-        from eval.stats import wilson_interval
-
-        k = int(final.sum())
-        out["success"] = {"n_episodes": len(final), "success_rate": k / len(final),
-                          "success_ci95": list(wilson_interval(k, len(final)))}
-    dt = float(env_config.control_dt)
-    out["behaviour"] = summarise_measures(episode_measures(ds.arrays, control_dt=dt))
-    out["humanness"] = humanness(ds, config.n_rated, config.seed)
-    out["behaviour_dataset"] = ds
-    return out
+                  config: AssessConfig = AssessConfig()) -> dict[str, Any]:
+    """One-off `Assessor(...).assess(sac_run)` summary."""
+    return Assessor(env_config, config).assess(sac_run)[0]

@@ -47,7 +47,8 @@ class PaperConfig:
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
     eval_episodes: int = 1000
-    behaviour_episodes: int = 200
+    render: bool = True  # frame strips and videos (needs MUJOCO_GL=egl)
+    render_only: bool = False  # add strips/videos to a finished run, rewrite the report
     rated_episodes: int = 24
     ours_hand_weight: float = 1.0
     ours_learned_weight: float = 1.0
@@ -59,8 +60,9 @@ class PaperConfig:
     collect_batch: int = 50
 
     def __post_init__(self) -> None:
-        if self.trials > self.behaviour_episodes:
-            raise cli.ConfigError("--trials must not exceed --behaviour_episodes")
+        if max(self.trials, self.rated_episodes) > self.eval_episodes:
+            raise cli.ConfigError("--trials and --rated_episodes must not exceed "
+                                  "--eval_episodes")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
 
@@ -71,23 +73,21 @@ def cpu_config() -> PaperConfig:
                                eval_episodes=8, min_replay_size=512)
     return PaperConfig(
         env=EnvConfig(episode_length=50), small_pairs=10, large_pairs=30,
-        eval_episodes=64, behaviour_episodes=24, rated_episodes=12, trials=20,
-        baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384),
+        eval_episodes=64, rated_episodes=12, trials=20,
+        baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
         rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1,
     )
 
 
 def gpu_config() -> PaperConfig:
-    """One H100: the real study, sized to finish within about 20 minutes."""
-    base = sac.gpu_preset()
+    """One H100: the real study. Every SAC run has 489 steps an epoch of 1024 envs, so
+    all of them share one compiled program (`shared_trainer`)."""
+    base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1)
     return PaperConfig(
-        baseline_sac=dataclasses.replace(base, num_timesteps=8_000_000, num_evals=16,
-                                         checkpoint_replay=False),
-        rlhf_sac=dataclasses.replace(base, num_timesteps=3_000_000, num_evals=6,
-                                     checkpoint_replay=False),
-        finetune_sac=dataclasses.replace(base, num_timesteps=2_000_000, num_evals=4,
-                                         checkpoint_replay=False, min_replay_size=65_536),
-        collect_batch=500,
+        baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
+        rlhf_sac=dataclasses.replace(base, num_timesteps=2_000_000, num_evals=4),
+        finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
+        collect_batch=500, ours_rounds=2,
     )
 
 
@@ -99,8 +99,28 @@ def _log(msg: str) -> None:
 
 
 # ------------------------------------------------------------------------------ running
-def train_baseline(cfg: PaperConfig, root: Path, preset: str) -> Path:
-    from train import baseline
+def shared_trainer(cfg: PaperConfig) -> Any:
+    """One compiled SAC program for the baseline and every RLHF run.
+
+    The baseline trains on the hand-coded reward expressed as a learned reward with
+    blend (1, 0); every RLHF run swaps in its own reward params. Valid when the SAC
+    configs differ only in schedule (see `train.sac._reschedule`); else ``None``.
+    """
+    from train import rlhf
+
+    env = rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env))
+    try:
+        trainer = sac.make_trainer(env, cfg.rlhf_sac)
+        for other in (cfg.baseline_sac, cfg.finetune_sac):
+            sac._check_trainer_fits(sac._reschedule(trainer, env, other), env, other)
+    except ValueError as e:
+        _log(f"SAC configs differ beyond their schedule, one program each ({e})")
+        return None
+    return trainer
+
+
+def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> Path:
+    from train import baseline, rlhf
 
     out = root / "baseline"
     if (out / "eval.json").exists():
@@ -110,7 +130,9 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str) -> Path:
         return Path(cfg.baseline_run)
     bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env,
                                    eval_episodes=cfg.eval_episodes)
-    baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists())
+    env = rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env)) if trainer else None
+    baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists(), env=env,
+                 trainer=trainer)
     return out
 
 
@@ -125,12 +147,18 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str
         hand_weight=cfg.ours_hand_weight if is_ours else 0.0,
         learned_weight=cfg.ours_learned_weight if is_ours else 1.0,
         rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
-        eval_episodes=cfg.eval_episodes, behaviour_episodes=cfg.behaviour_episodes,
+        eval_episodes=cfg.eval_episodes,
         rated_episodes=cfg.rated_episodes,
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
         sac=cfg.finetune_sac if is_ours else cfg.rlhf_sac,
         stages=("collect", "label", "reward", "sac"),
     )
+    large = root / "rlhf_large" / "dataset"
+    if is_ours and (large / "labels").is_dir():
+        # Round 0 of ours sees the very preferences the paper's 1000-preference model
+        # saw; only what it does with them differs.
+        rcfg = dataclasses.replace(rcfg, dataset=str(large), labels=str(
+            large / "labels" / f"sim_s{rcfg.seed}.jsonl"))
     _log(f"{name}: {n_pairs} pairs, variant {variant}")
     _, trainer = rlhf.run(rcfg, out, trainer)
     return out, trainer
@@ -145,53 +173,63 @@ def final_policy(run: Path) -> Path:
 
 
 def assess(cfg: PaperConfig, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
-    from eval.assess import AssessConfig, assess_policy
+    """Assess every policy (cached in ``assess/<name>.json``) and keep 4 episodes each."""
+    from eval.assess import AssessConfig, Assessor
 
-    acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_behaviour=cfg.behaviour_episodes,
-                        n_rated=cfg.rated_episodes)
+    assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
+                                              n_trials=cfg.trials, n_rated=cfg.rated_episodes))
     results = {}
     for name, run in policies.items():
         cache = root / "assess" / f"{name}.json"
         if cache.exists():
             results[name] = json.loads(cache.read_text())
             continue
-        video = root / "media" / f"{name}.mp4"
-        res = assess_policy(run, cfg.env, acfg, video_path=video if run else None)
-        ds = res.pop("behaviour_dataset")
-        final = np.asarray(ds.arrays["success"])[:, -1] > 0.5
-        res["trials"] = {"n": cfg.trials, "successes": int(final[:cfg.trials].sum())}
-        res["strip"] = str(frame_strip(ds, cfg.env, root / "media" / f"{name}_strip.png"))
-        if run is None:
-            write_policy_video(ds, cfg.env, video)
-        res["video"] = str(video)
+        res, ds = assessor.assess(run)
+        episodes = root / "media" / f"{name}_episodes.npz"
+        episodes.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(episodes, qpos=ds.arrays["qpos"][:4],
+                            goal_pos=ds.arrays["goal_pos"][:4])
+        res["episodes"] = str(episodes.relative_to(root))
         rd.write_json_atomic(cache, res)
         results[name] = res
-        s = res["success"]
-        _log(f"assess {name}: success {s['success_rate']:.1%}, "
-             f"humanness {res['humanness']['mean']:.2f}")
+        _log(f"assess {name}: success {res['success']['success_rate']:.1%} over "
+             f"{res['success']['n_episodes']}, humanness {res['humanness']['mean']:.2f}")
     return results
 
 
-def frame_strip(ds: Any, env_cfg: EnvConfig, path: Path, n_frames: int = 6) -> Path:
-    """The paper's Figs. 1-2: frames of one rollout side by side."""
+def render_media(cfg: PaperConfig, root: Path, results: dict[str, Any]) -> None:
+    """Frame strips (the paper's Figs. 1-2) and videos from the kept episodes.
+
+    Needs an OpenGL context (``MUJOCO_GL=egl``); where there is none (the GPU machine
+    here) the report is written without them and ``--render_only=true`` adds them later.
+    """
+    for name, res in results.items():
+        data = np.load(root / res["episodes"])
+        strip = root / "media" / f"{name}_strip.png"
+        video = root / "media" / f"{name}.mp4"
+        frame_strip(data["qpos"][0], data["goal_pos"][0], cfg.env, strip)
+        write_policy_video(data["qpos"], data["goal_pos"], cfg.env, video)
+        res["strip"], res["video"] = str(strip), str(video)
+
+
+def frame_strip(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig, path: Path,
+                n_frames: int = 6) -> Path:
+    """Frames of one rollout side by side."""
     import mediapy
 
     from mjx_stretch.render import render_trajectory
 
-    qpos = np.asarray(ds.arrays["qpos"][0])
     idx = np.linspace(0, len(qpos) - 1, n_frames).round().astype(int)
-    frames = render_trajectory(qpos[idx], np.asarray(ds.arrays["goal_pos"][0]), env_cfg,
-                               height=180, width=240)
+    frames = render_trajectory(qpos[idx], goal, env_cfg, height=180, width=240)
     path.parent.mkdir(parents=True, exist_ok=True)
     mediapy.write_image(path, np.concatenate(list(frames), axis=1))
     return path
 
 
-def write_policy_video(ds: Any, env_cfg: EnvConfig, path: Path, n: int = 4) -> Path:
+def write_policy_video(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig,
+                       path: Path) -> Path:
     from mjx_stretch.render import render_trajectories, tile, write_video
 
-    qpos = np.asarray(ds.arrays["qpos"][:n])
-    goal = np.asarray(ds.arrays["goal_pos"][:n])
     return write_video(path, tile(render_trajectories(qpos, goal, env_cfg)),
                        fps=1.0 / env_cfg.control_dt)
 
@@ -427,20 +465,32 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     root.mkdir(parents=True, exist_ok=True)
     _log(f"run directory {root} (re-running continues where it stopped)")
     t0 = time.perf_counter()
-    baseline = train_baseline(cfg, root, preset)
-    runs: dict[str, Path] = {"baseline": baseline}
-    trainer = None
-    runs["rlhf_small"], trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper",
-                                           baseline, trainer)
-    runs["rlhf_large"], trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper",
-                                           baseline, trainer)
+    runs = {"baseline": root / "baseline", "rlhf_small": root / "rlhf_small",
+            "rlhf_large": root / "rlhf_large"}
     if not cfg.skip_ours:
-        runs["ours"], trainer = run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune",
-                                         baseline, None)
+        runs["ours"] = root / "ours"
+    if not cfg.render_only:
+        shared = trainer = shared_trainer(cfg)
+        baseline = train_baseline(cfg, root, preset, trainer)
+        runs["baseline"] = baseline
+        _, trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline,
+                              trainer)
+        _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper", baseline,
+                              trainer)
+        if not cfg.skip_ours:
+            run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune", baseline,
+                     trainer if shared is not None else None)
     policies: dict[str, Path | None] = {name: final_policy(run) for name, run in runs.items()}
     policies["scripted"] = None
     results = assess(cfg, policies, root)
     wall = time.perf_counter() - t0
+    timing = root / "timing.json"
+    if cfg.render_only and timing.exists():
+        wall = json.loads(timing.read_text())["wall_s"]
+    else:
+        rd.write_json_atomic(timing, {"wall_s": wall, "preset": preset})
+    if cfg.render or cfg.render_only:
+        render_media(cfg, root, results)
     md_path, html_path = write_report(root, cfg, results, runs, wall, preset)
     _log(f"report: {md_path} and {html_path} ({wall / 60:.1f} min)")
     return results

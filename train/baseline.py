@@ -76,14 +76,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return run(cfg, run_path, preset=extra["preset"], resume=bool(resume))
 
 
-def run(cfg: BaselineConfig, run: Path, preset: str = "cpu",
-        resume: bool = False) -> dict[str, Any]:
-    """Train into ``run`` (continuing it if ``resume``), evaluate, write eval.json."""
-    env = CupPlacementEnv(cfg.env)
+def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = False,
+        env: CupPlacementEnv | None = None, trainer: sac.Trainer | None = None
+        ) -> dict[str, Any]:
+    """Train into ``run`` (continuing it if ``resume``), evaluate, write eval.json.
+
+    ``env`` may carry another reward function whose params make it the hand-coded
+    reward (e.g. `train.rlhf.hand_coded_as_learned`), with a ``trainer`` built for it,
+    so the baseline and the RLHF runs share one compiled program.
+    """
+    env = env if env is not None else CupPlacementEnv(cfg.env)
     run = Path(run)
     extra = {"preset": preset}
     print(f"[baseline] run directory {run}", flush=True)
-    trainer = sac.make_trainer(env, cfg.sac)
+    trainer = trainer if trainer is not None else sac.make_trainer(env, cfg.sac)
     t0 = time.perf_counter()
     result = sac.train(
         env, cfg.sac, run, resume=bool(resume), trainer=trainer,

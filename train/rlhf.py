@@ -14,7 +14,8 @@ Stages, each also runnable alone on an existing run directory (``--run_dir`` and
    ``--labels`` names people's labels from the labelling page;
 3. **reward**: train the preference classifier (`train.reward_train`);
 4. **sac**: SAC with the learned reward fused into the env step;
-5. **eval**: success over 1000 episodes, simulated humanness, behaviour measures.
+5. **eval**: success over 1000 episodes, simulated humanness, behaviour measures
+   (`eval.assess`).
 
 Variants: ``paper`` trains SAC from scratch on the learned reward alone (the study's
 method); ``finetune`` starts from ``--baseline_run``'s policy and critic and trains on
@@ -61,7 +62,6 @@ class RLHFConfig:
     stages: tuple[str, ...] = STAGES
     seed: int = 0
     eval_episodes: int = 1000
-    behaviour_episodes: int = 200
     rated_episodes: int = 24
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collect: CollectConfig = dataclasses.field(default_factory=CollectConfig)
@@ -93,8 +93,8 @@ class RLHFConfig:
 
 def cpu_config() -> RLHFConfig:
     """Minutes on two CPU cores: a small SAC, 1000 evaluation episodes cut to 128."""
-    return RLHFConfig(sac=sac.cpu_preset(), eval_episodes=128, behaviour_episodes=32,
-                      rated_episodes=24, collect=CollectConfig(batch_size=50))
+    return RLHFConfig(sac=sac.cpu_preset(), eval_episodes=128, rated_episodes=24,
+                      collect=CollectConfig(batch_size=50))
 
 
 def gpu_config() -> RLHFConfig:
@@ -200,6 +200,23 @@ def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
     return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
 
 
+def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
+    """The hand-coded reward dressed as a `LearnedReward` (blend 1 / 0, untrained MLP).
+
+    Same reward values as the plain env, but the same reward-function class and
+    parameter shapes as every learned reward of ``cfg.reward``'s architecture: a SAC
+    trainer built on it also trains on any learned reward without compiling again.
+    """
+    from mjx_stretch.rewards import HandCodedReward
+    from models.reward_model import LearnedReward
+
+    obs_size = CupPlacementEnv(cfg.env).observation_size
+    reward = LearnedReward(cfg.reward.model_config(), obs_size=obs_size, action_size=6,
+                           hand=HandCodedReward(cfg.env.reward), hand_weight=1.0,
+                           learned_weight=0.0)
+    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=reward.init_params())
+
+
 def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
               init_from: Path | None, trainer: Any = None) -> tuple[Path, Any]:
     """SAC on the learned reward (from scratch, or fine-tuning ``init_from``)."""
@@ -223,10 +240,9 @@ def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
     """Success over ``eval_episodes``, humanness and behaviour -> ``out`` (JSON)."""
     from eval.assess import AssessConfig, assess_policy
 
-    acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_behaviour=cfg.behaviour_episodes,
-                        n_rated=cfg.rated_episodes)
+    acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_rated=cfg.rated_episodes,
+                        n_trials=min(20, cfg.eval_episodes))
     result = assess_policy(policy_run, cfg.env, acfg)
-    result.pop("behaviour_dataset")
     rd.write_json_atomic(out, result)
     s, h = result["success"], result["humanness"]
     _log(f"eval: success {s['success_rate']:.1%} over {s['n_episodes']} episodes, "

@@ -652,6 +652,30 @@ def _restore_state(ckpts: rd.Checkpoints, state: RunState, with_replay: bool) ->
     return out
 
 
+# Fields that change how long a run is, not what its compiled programs compute.
+_SCHEDULE_FIELDS = ("num_timesteps", "num_evals", "seed", "checkpoint_every",
+                    "keep_checkpoints", "checkpoint_replay")
+
+
+def _reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
+    """The same compiled trainer for a run of another length, where that is sound.
+
+    A run that differs only in `_SCHEDULE_FIELDS` and has the same ``steps_per_epoch``
+    runs the very same programs (e.g. a 3.5M-step baseline and 2M-step RLHF runs of
+    489 steps an epoch), so it shares the trainer's compilations.
+    """
+    resolved = dataclasses.replace(
+        config, episode_length=ev.resolve_episode_length(env, config.episode_length))
+    if resolved == trainer.config:
+        return trainer
+    same_programs = dataclasses.replace(
+        resolved, **{f: getattr(trainer.config, f) for f in _SCHEDULE_FIELDS})
+    steps = -(-resolved.num_timesteps // (resolved.num_evals * resolved.num_envs))
+    if same_programs == trainer.config and steps == trainer.steps_per_epoch:
+        return dataclasses.replace(trainer, config=resolved)
+    return trainer  # _check_trainer_fits names what differs
+
+
 def _check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
     """A reused trainer must have been built for this env class/config and SAC config.
 
@@ -792,7 +816,8 @@ def train(
     anything is saved for that epoch.
     """
     t_start = time.perf_counter()
-    trainer = trainer or make_trainer(env, config)
+    trainer = make_trainer(env, config) if trainer is None else _reschedule(
+        trainer, env, config)
     cfg = trainer.config
     _check_trainer_fits(trainer, env, config)
     if init_from is not None and not resume:
