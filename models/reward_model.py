@@ -81,14 +81,21 @@ class RewardModelConfig:
     docstring); ``'sum'`` is there to reproduce Christiano et al. exactly.
     ``input_clip`` bounds the standardised inputs so states far outside the labelled
     data (which a policy optimising the learned reward will find) cannot drive the MLP
-    into arbitrary extrapolation.
+    into arbitrary extrapolation. ``use_next_obs`` also feeds the step's observation
+    change ``o_{t+1} - o_t`` (``RewardContext.next_obs``), so a step's score can see what
+    that step achieved (e.g. the cup's progress to the goal) instead of inferring it
+    from the state alone. It is still a function of the trajectory the paper's classifier
+    saw (its ``o_{t+1}`` is the next element); ``False`` is the literal ``(o_t, a_t)``
+    step input. Defaults are the measured best (docs/REWARD_MODEL.md): ReLU, 5 members,
+    next-observation input.
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "silu"
+    activation: str = "relu"
     aggregation: str = "mean"
-    ensemble: int = 1
+    ensemble: int = 5
     input_clip: float = 10.0
+    use_next_obs: bool = True
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -130,7 +137,7 @@ class StepMLP(nn.Module):
     """
 
     hidden_sizes: Sequence[int]
-    activation: str = "silu"
+    activation: str = "relu"
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -144,7 +151,8 @@ class StepMLP(nn.Module):
 class NormStats:
     """Statistics of the training data stored with the model (all arrays, so data).
 
-    ``obs_*``/``act_*`` standardise the MLP's inputs; ``score_mean``/``score_std`` ``[M]``
+    ``obs_*``/``act_*``/``dobs_*`` (observation change, used with ``use_next_obs``)
+    standardise the MLP's inputs; ``score_mean``/``score_std`` ``[M]``
     standardise each ensemble member's step score over the dataset's steps;
     ``out_scale``/``out_shift`` then map the member average onto the per-step
     statistics of the hand-coded reward, so SAC hyperparameters tuned for that reward
@@ -155,6 +163,8 @@ class NormStats:
     obs_std: Array
     act_mean: Array
     act_std: Array
+    dobs_mean: Array
+    dobs_std: Array
     score_mean: Array
     score_std: Array
     out_shift: Array
@@ -167,6 +177,7 @@ class NormStats:
         return cls(
             obs_mean=jnp.zeros((obs_size,), f), obs_std=jnp.ones((obs_size,), f),
             act_mean=jnp.zeros((action_size,), f), act_std=jnp.ones((action_size,), f),
+            dobs_mean=jnp.zeros((obs_size,), f), dobs_std=jnp.ones((obs_size,), f),
             score_mean=jnp.zeros((ensemble,), f), score_std=jnp.ones((ensemble,), f),
             out_shift=jnp.zeros((), f), out_scale=jnp.ones((), f))
 
@@ -176,12 +187,15 @@ class NormStats:
 
 
 def input_stats(obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-feature mean/std of observations ``[..., D]`` and actions ``[..., A]``.
+    """Per-feature mean/std of steps' inputs: obs ``[N, T+1, D]``, actions ``[N, T, A]``.
 
-    Constant features (std below 1e-6: e.g. a goal that never moves in a dataset) get
-    std 1 so they are centred but not blown up.
+    Observations before each action (``obs[:, :-1]``), the actions, and the observation
+    changes ``obs[:, 1:] - obs[:, :-1]``. Constant features (std below 1e-6: e.g. a
+    goal that never moves in a dataset) get std 1 so they are centred, not blown up.
     """
-    o = np.asarray(obs, np.float64).reshape(-1, obs.shape[-1])
+    full = np.asarray(obs, np.float64)
+    o = full[:, :-1].reshape(-1, full.shape[-1])
+    do = np.diff(full, axis=1).reshape(-1, full.shape[-1])
     a = np.asarray(actions, np.float64).reshape(-1, actions.shape[-1])
 
     def ms(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -190,7 +204,9 @@ def input_stats(obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
 
     om, os_ = ms(o)
     am, as_ = ms(a)
-    return {"obs_mean": om, "obs_std": os_, "act_mean": am, "act_std": as_}
+    dm, ds = ms(do)
+    return {"obs_mean": om, "obs_std": os_, "act_mean": am, "act_std": as_,
+            "dobs_mean": dm, "dobs_std": ds}
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -200,19 +216,32 @@ def init_mlp(config: RewardModelConfig, obs_size: int, action_size: int,
              rng: Array) -> PyTree:
     """Fresh MLP params stacked over ``config.ensemble`` members (leading axis M)."""
     net = StepMLP(config.hidden_sizes, config.activation)
-    x = jnp.zeros((obs_size + action_size,), jnp.float32)
+    n_in = obs_size * (2 if config.use_next_obs else 1) + action_size
+    x = jnp.zeros((n_in,), jnp.float32)
     keys = jax.random.split(rng, config.ensemble)
     return jax.vmap(lambda k: net.init(k, x)["params"])(keys)
 
 
 def member_step_scores(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                       obs: Array, action: Array) -> Array:
-    """Raw step scores ``s_t`` of every member: ``obs [..., D], action [..., A] -> [M, ...]``."""
+                       obs: Array, action: Array, next_obs: Array) -> Array:
+    """Raw step scores ``s_t`` of every member: ``[..., D], [..., A], [..., D] -> [M, ...]``.
+
+    ``obs`` is the observation before the action and ``next_obs`` the one after (read
+    only with ``config.use_next_obs``), as in ``RewardContext``.
+    """
     net = StepMLP(config.hidden_sizes, config.activation)
-    o = (obs - norm.obs_mean) / norm.obs_std
-    a = (action - norm.act_mean) / norm.act_std
-    x = jnp.clip(jnp.concatenate([o, a], axis=-1), -config.input_clip, config.input_clip)
+    parts = [(obs - norm.obs_mean) / norm.obs_std, (action - norm.act_mean) / norm.act_std]
+    if config.use_next_obs:
+        parts.append((next_obs - obs - norm.dobs_mean) / norm.dobs_std)
+    x = jnp.clip(jnp.concatenate(parts, axis=-1), -config.input_clip, config.input_clip)
     return jax.vmap(lambda p: net.apply({"params": p}, x))(mlp)
+
+
+def trajectory_step_scores(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
+                           obs: Array, actions: Array) -> Array:
+    """Step scores of trajectories in the dataset layout: obs ``[..., T+1, D]``, actions
+    ``[..., T, A]`` -> ``[M, ..., T]`` (step t sees ``obs[t]``, ``actions[t]``, ``obs[t+1]``)."""
+    return member_step_scores(config, mlp, norm, obs[..., :-1, :], actions, obs[..., 1:, :])
 
 
 def aggregate(config: RewardModelConfig, step_scores: Array, axis: int = -1) -> Array:
@@ -224,12 +253,9 @@ def aggregate(config: RewardModelConfig, step_scores: Array, axis: int = -1) -> 
 
 def member_trajectory_logits(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
                              obs: Array, actions: Array) -> Array:
-    """Raw trajectory logits per member: ``obs [..., T, D], actions [..., T, A] -> [M, ...]``.
-
-    ``obs`` are the observations *before* each action (``dataset obs[:, :T]``), the same
-    ``ctx.obs`` the env hands the reward at each step.
-    """
-    return aggregate(config, member_step_scores(config, mlp, norm, obs, actions))
+    """Raw trajectory logits per member: obs ``[..., T+1, D]`` (the dataset's layout, the
+    state after reset first), actions ``[..., T, A]`` -> ``[M, ...]``."""
+    return aggregate(config, trajectory_step_scores(config, mlp, norm, obs, actions))
 
 
 def standardise_members(norm: NormStats, member_values: Array) -> Array:
@@ -240,15 +266,15 @@ def standardise_members(norm: NormStats, member_values: Array) -> Array:
 
 
 def normalised_step_reward(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                           obs: Array, action: Array) -> Array:
-    """The learned per-step reward SAC sees: ``[..., D], [..., A] -> [...]``.
+                           obs: Array, action: Array, next_obs: Array) -> Array:
+    """The learned per-step reward SAC sees: ``[..., D], [..., A], [..., D] -> [...]``.
 
     Each member's score standardised by its own dataset statistics, averaged over
     members, then mapped by ``out_scale``/``out_shift``. A positive affine map of
     ``s_t`` per member, so for one member the ordering of trajectories (and the
     paper's ``log(p/(1-p))`` up to scale and shift) is unchanged.
     """
-    z = standardise_members(norm, member_step_scores(config, mlp, norm, obs, action))
+    z = standardise_members(norm, member_step_scores(config, mlp, norm, obs, action, next_obs))
     return jnp.mean(z, axis=0) * norm.out_scale + norm.out_shift
 
 
@@ -311,6 +337,7 @@ class RewardContextLike(Protocol):
 
     obs: Array
     action: Array
+    next_obs: Array
 
 
 class RewardFnLike(Protocol):
@@ -398,7 +425,7 @@ class LearnedReward:
     def __call__(self, params: LearnedRewardParams,
                  ctx: Any) -> tuple[Array, dict[str, Array]]:
         learned = normalised_step_reward(self.config, params.mlp, params.norm,
-                                         ctx.obs, ctx.action)
+                                         ctx.obs, ctx.action, ctx.next_obs)
         hand_reward, hand_terms = self.hand(params.hand, ctx)
         reward = params.hand_weight * hand_reward + params.learned_weight * learned
         terms = dict(hand_terms)
@@ -410,11 +437,11 @@ class LearnedReward:
                           actions: Array) -> Array:
         """Ensemble trajectory logit (normalised, before the final affine map).
 
-        ``obs [..., T, D]`` before each action, ``actions [..., T, A]`` -> ``[...]``;
+        ``obs [..., T+1, D]`` (dataset layout), ``actions [..., T, A]`` -> ``[...]``;
         the higher of two is the predicted preferred trajectory.
         """
         raw = member_trajectory_logits(self.config, params.mlp, params.norm, obs, actions)
-        return ensemble_trajectory_logit(self.config, params.norm, raw, obs.shape[-2])
+        return ensemble_trajectory_logit(self.config, params.norm, raw, actions.shape[-2])
 
 
 def with_blend(params: LearnedRewardParams, hand_weight: float,

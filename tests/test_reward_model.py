@@ -22,6 +22,7 @@ from models.reward_model import (
     RewardModelError,
     hand_coded_only,
     member_trajectory_logits,
+    trajectory_step_scores,
     with_blend,
 )
 from train.labels import PreferenceLabel, now_iso
@@ -36,7 +37,7 @@ from train.reward_train import (
 )
 
 OBS, ACT, T = 6, 6, 10
-SMALL = dict(hidden_sizes=(32, 32), batch_size=32, max_epochs=60, patience=15)
+SMALL = dict(hidden_sizes=(32, 32), batch_size=32, max_epochs=60, patience=15, ensemble=1)
 
 
 class Ctx(NamedTuple):
@@ -113,44 +114,51 @@ def test_learns_hidden_score_above_chance(data, trained, mode) -> None:
     assert len(result.history["val_accuracy"]) == m["epochs_run"]
 
 
-def test_ensemble_members_normalised_separately(data) -> None:
+def test_cross_validated_ensemble_members_normalised_separately(data) -> None:
     result = fit(data, mode="bradley_terry", ensemble=3, max_epochs=20)
+    m = result.metrics
+    # Three folds: every strict label is held out by exactly one member.
+    assert m["cv_folds"] == 3 and len(m["val_member_accuracy"]) == 3
+    assert m["val_n_strict"] == m["labels"]["strict"]
     p = result.params
     assert p.norm.score_mean.shape == (3,) and p.norm.score_std.shape == (3,)
     assert all(x.shape[0] == 3 for x in jax.tree.leaves(p.mlp))
     assert len(set(np.round(np.asarray(p.norm.score_std), 6))) == 3  # own stats per member
     # Each member's step score, standardised with its own stats, is mean 0 / std 1 over
     # the data's steps.
-    obs = jnp.asarray(data["obs"][:, :T])
-    raw = jax.vmap(lambda o, a: member_trajectory_logits(
-        result.reward.config, p.mlp, p.norm, o[:, None], a[:, None]), in_axes=1, out_axes=2)(
-        obs, jnp.asarray(data["actions"]))  # [M, N, T] per-step scores (T=1 trajectories)
+    raw = trajectory_step_scores(result.reward.config, p.mlp, p.norm,
+                                 jnp.asarray(data["obs"]), jnp.asarray(data["actions"]))
     z = (raw - p.norm.score_mean[:, None, None]) / p.norm.score_std[:, None, None]
     np.testing.assert_allclose(z.mean(axis=(1, 2)), 0.0, atol=1e-3)
     np.testing.assert_allclose(z.std(axis=(1, 2)), 1.0, atol=1e-3)
-    assert result.metrics["test_accuracy"] > 0.65
+    assert m["test_accuracy"] > 0.65 and m["val_accuracy"] > 0.65
 
 
 def test_learned_reward_matches_hand_scale(data, trained) -> None:
     """Over the dataset's steps the learned reward has the hand-coded reward's mean/std."""
     r, p = trained.reward, trained.params
     obs = jnp.asarray(data["obs"][:, :T]).reshape(-1, OBS)
+    nxt = jnp.asarray(data["obs"][:, 1:]).reshape(-1, OBS)
     act = jnp.asarray(data["actions"]).reshape(-1, ACT)
-    ctx = make_ctx(np.random.default_rng(0), (obs.shape[0],))._replace(obs=obs, action=act)
+    ctx = make_ctx(np.random.default_rng(0), (obs.shape[0],))._replace(
+        obs=obs, action=act, next_obs=nxt)
     _, terms = jax.jit(jax.vmap(r, in_axes=(None, 0)))(p, ctx)
     assert abs(float(terms["learned"].mean()) - (-0.5)) < 1e-3
     assert abs(float(terms["learned"].std()) - 0.2) < 1e-3
 
 
 def test_mean_aggregation_is_horizon_invariant() -> None:
-    cfg = RewardModelConfig(hidden_sizes=(8,))
+    """A trajectory that loops back to its start, played twice, keeps its logit."""
+    cfg = RewardModelConfig(hidden_sizes=(8,), use_next_obs=True)
     reward = LearnedReward(cfg, obs_size=OBS, action_size=ACT, hand=StandInHand())
     p = reward.init_params()
     mlp = jax.tree.map(lambda x: x + 0.1, p.mlp)  # non-zero output layer
     rng = np.random.default_rng(0)
     o, a = rng.normal(size=(T, OBS)), rng.normal(size=(T, ACT))
-    one = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(o), jnp.asarray(a))
-    two = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(np.concatenate([o, o])),
+    once = np.concatenate([o, o[:1]])
+    twice = np.concatenate([o, o, o[:1]])
+    one = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(once), jnp.asarray(a))
+    two = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(twice),
                                    jnp.asarray(np.concatenate([a, a])))
     np.testing.assert_allclose(one, two, rtol=1e-5)
 
@@ -192,6 +200,10 @@ def test_bad_inputs_name_the_cause(data) -> None:
     few = [_label(i, ids[2 * i], ids[2 * i + 1], "left") for i in range(2)] + ties[2:]
     with pytest.raises(RewardModelError, match="only 2 labelled pairs with a strict"):
         train_reward_model(obs, act, ids, few, cfg, hand=StandInHand(), log=None)
+    with pytest.raises(RewardModelError, match="need at least 5 for 5-fold"):
+        four = [_label(i, ids[2 * i], ids[2 * i + 1], "right") for i in range(4)]
+        train_reward_model(obs, act, ids, four, dataclasses.replace(cfg, ensemble=5),
+                           hand=StandInHand(), log=None)
     with pytest.raises(RewardModelError, match=r"obs \(20, 11, 6\) and actions"):
         train_reward_model(obs, act[:, :5], ids, few, cfg, hand=StandInHand(), log=None)
 

@@ -64,8 +64,8 @@ from models.reward_model import (
     ensemble_trajectory_logit,
     init_mlp,
     input_stats,
-    member_step_scores,
     standardise_members,
+    trajectory_step_scores,
 )
 from train.cli import ConfigError, parse_config, to_dict
 from train.labels import PreferenceLabel, latest_per_pair
@@ -85,7 +85,7 @@ CURVE_PNG = "accuracy.png"
 class RewardTrainConfig:
     """Everything that made a reward model (saved with it). Paths are for the CLI.
 
-    Architecture fields (``hidden_sizes`` .. ``input_clip``) are those of
+    Architecture fields (``hidden_sizes`` .. ``use_next_obs``) are those of
     :class:`models.reward_model.RewardModelConfig`, flat here so the command line reads
     ``--ensemble=3`` rather than ``--model.ensemble=3``.
     """
@@ -97,12 +97,14 @@ class RewardTrainConfig:
     mode: str = "classifier"  # classifier (the paper) | bradley_terry (Christiano et al.)
     include_ties: bool = False
     hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "silu"
+    activation: str = "relu"
     aggregation: str = "mean"
-    ensemble: int = 1
+    ensemble: int = 5
     input_clip: float = 10.0
-    bootstrap: bool = True  # resample training pairs per member (only when ensemble > 1)
-    val_fraction: float = 0.2
+    use_next_obs: bool = True
+    bootstrap: bool = False  # resample each member's training pairs (Christiano et al.)
+    val_fraction: float = 0.2  # used by one shared split (ensemble 1 or cross_validate=false)
+    cross_validate: bool = True  # ensemble > 1: member m validates on fold m of `ensemble`
     min_pairs: int = 4  # fewer strict pairs than this cannot be split meaningfully
     seed: int = 0
     learning_rate: float = 1e-3
@@ -127,11 +129,17 @@ class RewardTrainConfig:
         except RewardModelError as e:
             raise ConfigError(str(e)) from None
 
+    @property
+    def folds(self) -> int:
+        """Number of cross-validation folds (0: one shared train/validation split)."""
+        return self.ensemble if self.cross_validate and self.ensemble >= 2 else 0
+
     def model_config(self) -> RewardModelConfig:
         """The architecture part, as stored with the model."""
         return RewardModelConfig(hidden_sizes=tuple(self.hidden_sizes),
                                  activation=self.activation, aggregation=self.aggregation,
-                                 ensemble=self.ensemble, input_clip=self.input_clip)
+                                 ensemble=self.ensemble, input_clip=self.input_clip,
+                                 use_next_obs=self.use_next_obs)
 
 
 PRESETS: dict[str, Callable[[], RewardTrainConfig]] = {
@@ -237,6 +245,113 @@ def split_pairs(table: PairTable, val_fraction: float, seed: int,
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
+def fold_pairs(table: PairTable, k: int, seed: int, min_pairs: int = 4) -> np.ndarray:
+    """Seeded fold index ``[P]`` in ``0..k-1`` per row, by pair id; every fold has strict pairs.
+
+    Raises :class:`RewardModelError` if there are fewer strict pairs than folds (or than
+    ``min_pairs``).
+    """
+    strict_pairs = sorted({p for p, s in zip(table.pair_ids, table.strict, strict=True) if s})
+    need = max(int(min_pairs), int(k), 2)
+    if len(strict_pairs) < need:
+        raise RewardModelError(
+            f"only {len(strict_pairs)} labelled pairs with a strict (left/right) answer; need "
+            f"at least {need} for {k}-fold cross-validation; label more pairs")
+    strict_set = set(strict_pairs)
+    tie_only = sorted(set(table.pair_ids) - strict_set)
+    rng = np.random.default_rng(seed)
+    order = ([strict_pairs[i] for i in rng.permutation(len(strict_pairs))]
+             + [tie_only[i] for i in rng.permutation(len(tie_only))])
+    fold_of = {p: i % k for i, p in enumerate(order)}
+    return np.asarray([fold_of[p] for p in table.pair_ids], np.int64)
+
+
+def member_masks(table: PairTable, config: RewardTrainConfig,
+                 ensemble: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-member training weights and validation masks, both ``[M, P]``.
+
+    One split: every member validates on the same held-out pairs. Cross-validation
+    (``ensemble = k`` members, ``cross_validate``): member m validates on fold m and
+    trains on the others, so the ensemble uses every
+    label and each label has an out-of-fold prediction. ``bootstrap`` (ensembles only)
+    replaces a member's training rows by a resample with replacement (counts as weights).
+    """
+    if config.folds:
+        fold = fold_pairs(table, config.folds, config.seed, config.min_pairs)
+        val = np.stack([fold == m for m in range(ensemble)]).astype(np.float32)
+        train = 1.0 - val
+    else:
+        tr, va = split_pairs(table, config.val_fraction, config.seed, config.min_pairs)
+        val = np.zeros((ensemble, len(table)), np.float32)
+        val[:, va] = 1.0
+        train = np.zeros_like(val)
+        train[:, tr] = 1.0
+    if ensemble > 1 and config.bootstrap:
+        rng = np.random.default_rng([config.seed, 0xB007])
+        for m in range(ensemble):
+            rows = np.flatnonzero(train[m])
+            train[m] = 0.0
+            train[m, rows] = np.bincount(rng.integers(0, len(rows), len(rows)),
+                                         minlength=len(rows))
+    return train.astype(np.float32), val
+
+
+def member_evaluation(cfg: RewardModelConfig, mode: str, norm: NormStats,
+                      member_logits: np.ndarray, table: PairTable, train_w: np.ndarray,
+                      val_w: np.ndarray, cv: bool, horizon: int) -> dict[str, Any]:
+    """Per-epoch losses and accuracies from raw member logits ``[M, N]``.
+
+    ``member_val_loss [M]`` drives early stopping. Accuracy is on strict rows: with one
+    shared split, of the normalised ensemble (what SAC optimises); with folds, each row
+    judged by the member that did not train on it (out-of-fold), and training accuracy
+    the members' mean on their own training rows.
+    """
+    li, ri, tg = table.left, table.right, table.target
+    loss = np.asarray(LOSSES[mode](jnp.asarray(member_logits[:, li]),
+                                   jnp.asarray(member_logits[:, ri]), jnp.asarray(tg)[None]))
+    tb = (train_w > 0).astype(np.float64)
+    m_train = (tb * loss).sum(1) / np.maximum(tb.sum(1), 1)
+    m_val = (val_w * loss).sum(1) / np.maximum(val_w.sum(1), 1)
+    strict = table.strict.astype(np.float64)
+    out: dict[str, Any] = {"train_loss": float(m_train.mean()), "val_loss": float(m_val.mean()),
+                           "member_val_loss": m_val}
+    if cv:
+        correct = _credit(member_logits[:, li] - member_logits[:, ri], tg > 0.5)
+        out["train_accuracy"] = float((tb * correct * strict).sum() / (tb * strict).sum())
+        out["val_accuracy"] = float((val_w * correct * strict).sum() / (val_w * strict).sum())
+    else:
+        ens = np.asarray(ensemble_trajectory_logit(cfg, norm, jnp.asarray(member_logits),
+                                                   horizon))
+        correct = _credit(ens[li] - ens[ri], tg > 0.5)
+        tr, va = tb[0] * strict, val_w[0] * strict
+        out["train_accuracy"] = float((tr * correct).sum() / max(tr.sum(), 1))
+        out["val_accuracy"] = float((va * correct).sum() / max(va.sum(), 1))
+    return out
+
+
+def out_of_fold_metrics(mode: str, member_logits: np.ndarray, table: PairTable,
+                        val_w: np.ndarray) -> dict[str, Any]:
+    """Cross-validated held-out metrics: each row scored by the member of its fold."""
+    fold = np.argmax(val_w, axis=0)
+    cols = np.arange(len(table))
+    ll = member_logits[fold, table.left]
+    lr = member_logits[fold, table.right]
+    strict = table.strict
+    want = table.target[strict] > 0.5
+    loss = np.asarray(LOSSES[mode](jnp.asarray(ll), jnp.asarray(lr), jnp.asarray(table.target)))
+    out: dict[str, Any] = {
+        "loss": float(loss.mean()), "n_pairs": int(len(cols)), "n_strict": int(strict.sum()),
+        "accuracy": float(_credit(ll[strict] - lr[strict], want).mean()),
+        "member_accuracy": [
+            float(_credit(ll[strict & (fold == m)] - lr[strict & (fold == m)],
+                          table.target[strict & (fold == m)] > 0.5).mean())
+            for m in range(val_w.shape[0])]}
+    if mode == "classifier":
+        hits = np.concatenate([(ll[strict] > 0) == want, (lr[strict] > 0) == ~want])
+        out["traj_accuracy"] = float(hits.mean())
+    return out
+
+
 # ----------------------------------------------------------------------------- jitted pieces
 
 
@@ -245,7 +360,7 @@ def _trajectory_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats, obs: 
     """Per member and trajectory: logit, mean step score, mean squared step score [M, N]."""
 
     def one(xs: tuple[Array, Array]) -> tuple[Array, Array, Array]:
-        s = member_step_scores(cfg, mlp, norm, xs[0], xs[1])  # [M, T]
+        s = trajectory_step_scores(cfg, mlp, norm, xs[0], xs[1])  # [M, T]
         return aggregate(cfg, s), s.mean(-1), jnp.square(s).mean(-1)
 
     out = jax.lax.map(one, (obs, actions), batch_size=64)
@@ -257,7 +372,7 @@ def _ensemble_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats, obs: Ar
     """Mean and mean square, over all steps, of the member-averaged standardised score."""
 
     def one(xs: tuple[Array, Array]) -> tuple[Array, Array]:
-        z = standardise_members(norm, member_step_scores(cfg, mlp, norm, xs[0], xs[1]))
+        z = standardise_members(norm, trajectory_step_scores(cfg, mlp, norm, xs[0], xs[1]))
         z = z.mean(0)
         return z.mean(), jnp.square(z).mean()
 
@@ -283,7 +398,7 @@ def _make_epoch(cfg: RewardModelConfig, mode: str, optimizer: optax.GradientTran
                    right: Array, target: Array, w: Array) -> Array:
         b = left.shape[0]
         idx = jnp.concatenate([left, right])
-        s = member_step_scores(cfg, mlp, norm, obs[idx], actions[idx])  # [M, 2B, T]
+        s = trajectory_step_scores(cfg, mlp, norm, obs[idx], actions[idx])  # [M, 2B, T]
         logits = aggregate(cfg, s)
         per = loss_pair(logits[:, :b], logits[:, b:], target[None, :])  # [M, B]
         member = jnp.sum(w * per, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1e-6)
@@ -474,8 +589,10 @@ def train_reward_model(
         table = table.take(np.flatnonzero(keep))
         obs = np.where(finite[:, None, None], obs, 0.0)
         actions = np.where(finite[:, None, None], actions, 0.0)
-    train_rows, val_rows = split_pairs(table, config.val_fraction, config.seed,
-                                       config.min_pairs)
+    train_w, val_w = member_masks(table, config, cfg.ensemble)
+    cv = config.folds >= 2
+    train_rows = np.flatnonzero((train_w > 0).any(axis=0))  # rows some member trains on
+    val_rows = np.flatnonzero((val_w > 0).any(axis=0))
     test_table = None
     if test_labels is not None:
         test_table = pair_table(test_labels, traj_ids, config.include_ties, "test labels")
@@ -483,8 +600,8 @@ def train_reward_model(
     stats_rows = np.flatnonzero(finite)
     norm = NormStats.identity(d, a_size, cfg.ensemble).replace(
         **{k: jnp.asarray(v) for k, v in
-           input_stats(obs[stats_rows, :horizon], actions[stats_rows]).items()})
-    obs_j = jnp.asarray(obs[:, :horizon])
+           input_stats(obs[stats_rows], actions[stats_rows]).items()})
+    obs_j = jnp.asarray(obs)
     act_j = jnp.asarray(actions)
 
     key = jax.random.PRNGKey(config.seed)
@@ -494,21 +611,11 @@ def train_reward_model(
                             mask=_kernel_mask)
     opt_state = optimizer.init(mlp)
 
-    rng = np.random.default_rng(config.seed)
-    weights = np.zeros((cfg.ensemble, len(table)), np.float32)
-    for m in range(cfg.ensemble):
-        if cfg.ensemble > 1 and config.bootstrap:
-            weights[m, train_rows] = np.bincount(
-                rng.integers(0, len(train_rows), len(train_rows)),
-                minlength=len(train_rows))
-        else:
-            weights[m, train_rows] = 1.0
-
     epoch_fn = _make_epoch(cfg, config.mode, optimizer, len(train_rows), config.batch_size)
     moments_fn = jax.jit(functools.partial(_trajectory_moments, cfg))
     data = (norm, obs_j, act_j, jnp.asarray(table.left), jnp.asarray(table.right),
             jnp.asarray(table.target), jnp.asarray(train_rows, jnp.int32),
-            jnp.asarray(weights))
+            jnp.asarray(train_w))
 
     def evaluate(p: Any) -> tuple[NormStats, np.ndarray]:
         logits, m1, m2 = (np.asarray(x) for x in moments_fn(p, norm, obs_j, act_j))
@@ -521,32 +628,35 @@ def train_reward_model(
     best_epoch = 0
     since = 0
     n_epochs = 0
-    say(f"reward model: {config.mode}, {len(train_rows)} train / {len(val_rows)} val label rows, "
-        f"{n} trajectories x {horizon} steps, obs {d}, ensemble {cfg.ensemble}")
+    say(f"reward model: {config.mode}, {len(table)} label rows "
+        + (f"in {config.folds} folds" if cv else
+           f"({len(train_rows)} train / {len(val_rows)} val)")
+        + f", {n} trajectories x {horizon} steps, obs {d}, ensemble {cfg.ensemble}")
+    epoch_times: list[float] = []
+    t_loop = time.perf_counter()
     for epoch in range(1, config.max_epochs + 1):
+        t0 = time.perf_counter()
         key, k = jax.random.split(key)
         mlp, opt_state, _ = epoch_fn(mlp, opt_state, k, *data)
-        nrm, logits = evaluate(mlp)
-        tr = pair_metrics(cfg, config.mode, nrm, logits, table, train_rows, horizon)
-        va = pair_metrics(cfg, config.mode, nrm, logits, table, val_rows, horizon)
-        li, ri, tg = (jnp.asarray(x[val_rows]) for x in (table.left, table.right, table.target))
-        member_val = np.asarray(LOSSES[config.mode](logits[:, li], logits[:, ri], tg[None])
-                                ).mean(axis=1)
-        for k_, v in (("epoch", epoch), ("train_loss", tr["loss"]), ("val_loss", va["loss"]),
-                      ("train_accuracy", tr.get("accuracy", float("nan"))),
-                      ("val_accuracy", va.get("accuracy", float("nan")))):
-            history[k_].append(float(v))
-        improved = member_val < best_loss - 1e-5
+        nrm, logits = evaluate(mlp)  # to host: also waits for the epoch to finish
+        epoch_times.append(time.perf_counter() - t0)
+        ev = member_evaluation(cfg, config.mode, nrm, logits, table, train_w, val_w, cv,
+                               horizon)
+        history["epoch"].append(float(epoch))
+        for k_ in ("train_loss", "val_loss", "train_accuracy", "val_accuracy"):
+            history[k_].append(float(ev[k_]))
+        improved = ev["member_val_loss"] < best_loss - 1e-5
         if improved.any():
             best = _select_members(jnp.asarray(improved), mlp, best)
-            best_loss = np.where(improved, member_val, best_loss)
+            best_loss = np.where(improved, ev["member_val_loss"], best_loss)
             best_epoch, since = epoch, 0
         else:
             since += 1
         n_epochs = epoch
         if epoch == 1 or epoch % 25 == 0:
-            say(f"  epoch {epoch:4d}  train loss {tr['loss']:.4f} acc {tr.get('accuracy', 0):.3f}"
-                f"  val loss {va['loss']:.4f} acc {va.get('accuracy', 0):.3f}")
+            say(f"  epoch {epoch:4d}  train loss {ev['train_loss']:.4f} acc "
+                f"{ev['train_accuracy']:.3f}  val loss {ev['val_loss']:.4f} acc "
+                f"{ev['val_accuracy']:.3f}")
         if since >= config.patience:
             break
 
@@ -561,6 +671,7 @@ def train_reward_model(
     metrics: dict[str, Any] = {
         "mode": config.mode, "n_trajectories": n, "horizon": horizon, "obs_size": d,
         "action_size": a_size, "labels": dict(table.counts),
+        "cv_folds": config.folds,
         "train_rows": int(len(train_rows)), "val_rows": int(len(val_rows)),
         "epochs_run": n_epochs, "best_epoch": best_epoch,
         "stopped_early": n_epochs < config.max_epochs,
@@ -569,18 +680,30 @@ def train_reward_model(
         "out_shift": float(norm.out_shift), "out_scale": float(norm.out_scale),
         "hand_stats": None if hand_stats is None else list(hand_stats),
     }
-    splits = [("train", table, train_rows), ("val", table, val_rows)]
+    splits: list[tuple[str, PairTable, np.ndarray]] = [("train", table, train_rows)]
+    if not cv:
+        splits.append(("val", table, val_rows))
     if test_table is not None:
         splits.append(("test", test_table, np.arange(len(test_table))))
         metrics["test_labels"] = dict(test_table.counts)
     for name, tab, rows in splits:
         for k_, v in pair_metrics(cfg, config.mode, norm, logits, tab, rows, horizon).items():
             metrics[f"{name}_{k_}"] = v
-        if oracle_scores is not None:
+    if cv:
+        for k_, v in out_of_fold_metrics(config.mode, logits, table, val_w).items():
+            metrics[f"val_{k_}"] = v
+    if oracle_scores is not None:
+        for name, tab, rows in splits + ([("val", table, val_rows)] if cv else []):
             metrics[f"{name}_oracle_accuracy"] = oracle_accuracy(
                 tab, rows, np.asarray(oracle_scores, np.float64))
     metrics["train_seconds"] = time.perf_counter() - t_start
-    say(f"done: {n_epochs} epochs (best {best_epoch}), val accuracy "
+    metrics["loop_seconds"] = time.perf_counter() - t_loop
+    # The first epoch includes compiling the epoch and evaluation programs.
+    metrics["first_epoch_seconds"] = epoch_times[0]
+    metrics["epoch_seconds"] = (float(np.median(epoch_times[1:])) if len(epoch_times) > 1
+                                else epoch_times[0])
+    say(f"done: {n_epochs} epochs (best {best_epoch}), "
+        f"{'out-of-fold' if cv else 'val'} accuracy "
         f"{metrics.get('val_accuracy', float('nan')):.3f}"
         + (f", test accuracy {metrics['test_accuracy']:.3f}" if "test_accuracy" in metrics
            else "") + f", {metrics['train_seconds']:.1f}s")
@@ -632,7 +755,7 @@ def evaluate_preferences(reward: LearnedReward, params: LearnedRewardParams, obs
     table = pair_table(labels, traj_ids, include_ties)
     horizon = obs.shape[1] - 1
     logits, _, _ = jax.jit(functools.partial(_trajectory_moments, reward.config))(
-        params.mlp, params.norm, jnp.asarray(obs[:, :horizon]), jnp.asarray(actions))
+        params.mlp, params.norm, jnp.asarray(obs), jnp.asarray(actions))
     return pair_metrics(reward.config, mode, params.norm, np.asarray(logits), table,
                         np.arange(len(table)), horizon)
 

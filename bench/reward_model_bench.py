@@ -1,0 +1,253 @@
+"""Reward-model benchmarks: training time for 1000 preferences, and held-out accuracy.
+
+    python -m bench.reward_model_bench                       # timing, synthetic data
+    python -m bench.reward_model_bench --pairs=500 --horizon=100 --epochs=50
+    python -m bench.reward_model_bench --dataset=datasets/NAME --seeds=3   # + accuracy
+
+**Timing** trains on ``pairs`` synthetic pairs (1000 preferences by default) of the env's
+horizon and observation size for a fixed number of epochs (no early stopping, so rows
+are comparable) and reports compile time, the steady per-epoch time and the total, per
+mode and ensemble size, on whatever device JAX picked.
+
+**Accuracy** (``--dataset``) reproduces the paper's two models on a collected dataset
+labelled by the default simulated rater pool: disjoint random pairs of the dataset, the
+first 50 (100 preferences) and the first 500 (1000 preferences) for training (only
+those trajectories are given to training), and ``test_pairs`` further pairs of other
+trajectories as an independent held-out test labelled by the same pool. Each row
+reports the validation accuracy (the held-out share of the training labels, what the
+paper reported), the test accuracy, and the raters' agreement ceiling on the same test
+labels (how often the noise-free score agrees with them: the most any model can
+reach) together with the pool's expected ceiling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from train.cli import ConfigError, parse_config
+from train.reward_train import (
+    RewardTrainConfig,
+    evaluate_preferences,
+    synthetic_preferences,
+    train_reward_model,
+)
+
+PAPER = {50: 0.611, 500: 0.755}
+
+
+def _env_sizes() -> tuple[int, int]:
+    """The env's episode length and observation size (fallbacks if it cannot load)."""
+    try:
+        from mjx_stretch.env import OBS_SIZE, EnvConfig
+
+        return EnvConfig().episode_length, OBS_SIZE
+    except Exception:  # the env package is optional for this benchmark
+        return 100, 36
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """What to time and, with ``dataset``, what to measure accuracy on."""
+
+    pairs: int = 500
+    horizon: int = 0  # 0: the env's episode length
+    obs_size: int = 0  # 0: the env's observation size
+    epochs: int = 50
+    modes: tuple[str, ...] = ("classifier", "bradley_terry")
+    ensembles: tuple[int, ...] = (1, 5)
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    batch_size: int = 32
+    use_next_obs: bool = True  # false: the literal (o_t, a_t) step input
+    dataset: str = ""  # also run the accuracy experiment on this dataset
+    time: bool = True  # run the timing part (--time=false for accuracy only)
+    sizes: tuple[int, ...] = (50, 500)
+    test_pairs: int = 500
+    seeds: int = 3
+    pair_seed: int = 0
+    label_seed: int = 0
+    out: str = ""  # write the results as JSON here
+
+
+def _fmt_row(cells: Sequence[Any], widths: Sequence[int]) -> str:
+    return "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
+
+def print_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """A markdown table (pasteable into BENCHMARKS.md)."""
+    widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) for i, h in enumerate(header)]
+    print(_fmt_row(header, widths))
+    print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    for r in rows:
+        print(_fmt_row(r, widths))
+
+
+def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
+    """Fixed-epoch training runs on synthetic data; one result dict per (mode, ensemble)."""
+    horizon, obs_size = _env_sizes()
+    horizon = cfg.horizon or horizon
+    obs_size = cfg.obs_size or obs_size
+    data = synthetic_preferences(cfg.pairs, horizon=horizon, obs_size=obs_size, seed=0,
+                                 tie_fraction=0.0)
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); "
+          f"{cfg.pairs} pairs = {2 * cfg.pairs} preferences, T={horizon}, obs {obs_size}, "
+          f"MLP {cfg.hidden_sizes}, batch {cfg.batch_size} pairs, {cfg.epochs} epochs")
+    results = []
+    for mode in cfg.modes:
+        for ens in cfg.ensembles:
+            tc = RewardTrainConfig(mode=mode, ensemble=ens, hidden_sizes=cfg.hidden_sizes,
+                                   batch_size=cfg.batch_size, max_epochs=cfg.epochs,
+                                   patience=cfg.epochs, use_next_obs=cfg.use_next_obs)
+            r = train_reward_model(data.obs, data.actions, data.traj_ids, data.labels, tc,
+                                   hand=_NoHand(), log=None)
+            m = r.metrics
+            results.append({
+                "mode": mode, "ensemble": ens, "epochs": m["epochs_run"],
+                "compile_s": m["first_epoch_seconds"] - m["epoch_seconds"],
+                "epoch_s": m["epoch_seconds"], "total_s": m["train_seconds"],
+                "val_accuracy": m["val_accuracy"]})
+    print_table(
+        ["mode", "ensemble", "epochs", "compile s", "s / epoch", "total s", "val acc"],
+        [[r["mode"], r["ensemble"], r["epochs"], f"{r['compile_s']:.2f}", f"{r['epoch_s']:.3f}",
+          f"{r['total_s']:.1f}", f"{r['val_accuracy']:.3f}"] for r in results])
+    return results
+
+
+@dataclasses.dataclass(frozen=True)
+class _NoHand:
+    """A zero hand-coded reward, so timing does not need the env package."""
+
+    def init_params(self) -> dict[str, Any]:
+        return {}
+
+    def __call__(self, params: Any, ctx: Any) -> tuple[Any, dict[str, Any]]:
+        return 0.0 * ctx.obs[..., 0], {}
+
+
+def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
+    """The paper's two models (and Bradley-Terry) on a dataset, labelled by the pool."""
+    from train.dataset import load_dataset
+    from train.pairs import random_pairs
+    from train.raters import default_pool, expected_agreement, label_pairs, score_dataset
+    from train.reward_train import hand_step_stats, pair_table
+
+    ds = load_dataset(cfg.dataset)
+    n_train = max(cfg.sizes)
+    need = 2 * (n_train + cfg.test_pairs)
+    if ds.n < need:
+        raise ConfigError(f"{cfg.dataset} has {ds.n} trajectories; {n_train} training and "
+                          f"{cfg.test_pairs} test pairs need {need}")
+    pairs = random_pairs(ds.ids, n_train + cfg.test_pairs, seed=cfg.pair_seed)
+    dt = float(ds.manifest.get("env_config", {}).get("control_dt", 0.1))
+    pool = default_pool(dt)
+    scores = score_dataset(ds)
+    labels = label_pairs(scores, pairs, pool, seed=cfg.label_seed)
+    by_pair: dict[str, list[Any]] = {}
+    for lab in labels:
+        by_pair.setdefault(lab.pair_id, []).append(lab)
+    test_pairs = pairs[n_train:]
+    test_labels = [lab for p in test_pairs for lab in by_pair[p.pair_id]]
+    test_ids = sorted({t for p in test_pairs for t in (p.a, p.b)})
+    test = ds.subset(test_ids)
+    test_table = pair_table(test_labels, test.ids)
+    oracle = np.asarray([scores.by_id()[t] for t in test.ids])
+    ceiling_test = _oracle(test_table, oracle)
+    expected = expected_agreement(scores, test_pairs, pool)["ceiling"]
+    hand_stats = hand_step_stats(ds.arrays)
+    print(f"dataset {cfg.dataset}: {ds.n} trajectories, T={ds.horizon}, obs "
+          f"{ds.arrays['obs'].shape[-1]}; test: {len(test_pairs)} pairs, "
+          f"{int(test_table.strict.sum())} strict labels; raters' ceiling on them "
+          f"{ceiling_test:.3f} (pool expectation {expected:.3f})")
+    results = []
+    by_id = scores.by_id()
+    for n in cfg.sizes:
+        for seed in range(cfg.seeds):
+            # Seed 0 trains on the first n pairs; other seeds on another random n of the
+            # training pool, so small-data rows also vary which pairs were labelled.
+            pick = (np.arange(n) if seed == 0
+                    else np.sort(np.random.default_rng([seed, n]).permutation(n_train)[:n]))
+            tr_pairs = [pairs[i] for i in pick]
+            tr_labels = [lab for p in tr_pairs for lab in by_pair[p.pair_id]]
+            tr = ds.subset(sorted({t for p in tr_pairs for t in (p.a, p.b)}))
+            tr_oracle = np.asarray([by_id[t] for t in tr.ids])
+            for mode in cfg.modes:
+                for ens in cfg.ensembles:
+                    tc = RewardTrainConfig(mode=mode, ensemble=ens, seed=seed,
+                                           hidden_sizes=cfg.hidden_sizes,
+                                           batch_size=cfg.batch_size,
+                                           use_next_obs=cfg.use_next_obs)
+                    t0 = time.perf_counter()
+                    r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
+                                           tr_labels, tc, hand=_NoHand(), hand_stats=hand_stats,
+                                           oracle_scores=tr_oracle, log=None)
+                    ev = evaluate_preferences(r.reward, r.params, test.arrays["obs"],
+                                              test.arrays["actions"], test.ids, test_labels,
+                                              mode=mode)
+                    m = r.metrics
+                    results.append({
+                        "pairs": n, "mode": mode, "ensemble": ens, "seed": seed,
+                        "val_accuracy": m["val_accuracy"], "val_n": m["val_n_strict"],
+                        "val_ceiling": m["val_oracle_accuracy"],
+                        "test_accuracy": ev["accuracy"], "test_ceiling": ceiling_test,
+                        "expected_ceiling": expected, "best_epoch": m["best_epoch"],
+                        "seconds": time.perf_counter() - t0,
+                        "traj_accuracy": ev.get("traj_accuracy")})
+                    print(f"  {n} pairs {mode} x{ens} seed {seed}: val {m['val_accuracy']:.3f} "
+                          f"test {ev['accuracy']:.3f}", flush=True)
+    rows = []
+    for n in cfg.sizes:
+        for mode in cfg.modes:
+            for ens in cfg.ensembles:
+                key = (n, mode, ens)
+                rs = [r for r in results if (r["pairs"], r["mode"], r["ensemble"]) == key]
+                va = np.asarray([r["val_accuracy"] for r in rs])
+                te = np.asarray([r["test_accuracy"] for r in rs])
+                rows.append([
+                    f"{n} ({2 * n} prefs)", mode, ens, f"{PAPER.get(n, float('nan')):.3f}",
+                    f"{va.mean():.3f} ± {va.std():.3f}", f"{te.mean():.3f} ± {te.std():.3f}",
+                    f"{ceiling_test:.3f}", f"{(te.mean() - 0.5) / (ceiling_test - 0.5):.0%}"])
+    print_table(["training pairs", "mode", "ens", "paper", "val acc", "test acc",
+                 "ceiling", "of the way to ceiling"], rows)
+    return results
+
+
+def _oracle(table: Any, scores: np.ndarray) -> float:
+    from train.reward_train import oracle_accuracy
+
+    value = oracle_accuracy(table, np.arange(len(table)), scores)
+    return float("nan") if value is None else value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg, _ = parse_config(argv, {"default": BenchConfig}, default_preset="default")
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out: dict[str, Any] = {"device": jax.devices()[0].device_kind,
+                           "config": dataclasses.asdict(cfg)}
+    if cfg.time:
+        out["timing"] = run_timing(cfg)
+    if cfg.dataset:
+        try:
+            out["accuracy"] = run_accuracy(cfg)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+    if cfg.out:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.out).write_text(json.dumps(out, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
