@@ -48,6 +48,7 @@ class PaperConfig:
     trials: int = 20  # the paper's evaluation
     eval_episodes: int = 1000
     render: bool = True  # frame strips and videos (needs MUJOCO_GL=egl)
+    include_scripted: bool = True  # assess the scripted controller as a reference
     render_only: bool = False  # add strips/videos to a finished run, rewrite the report
     rated_episodes: int = 24
     ours_hand_weight: float = 1.0
@@ -85,9 +86,9 @@ def gpu_config() -> PaperConfig:
     base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1)
     return PaperConfig(
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
-        rlhf_sac=dataclasses.replace(base, num_timesteps=2_000_000, num_evals=4),
+        rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
-        collect_batch=500, ours_rounds=2,
+        collect_batch=100, ours_rounds=1,
     )
 
 
@@ -137,7 +138,8 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
 
 
 def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str,
-             baseline: Path, trainer: Any = None) -> tuple[Path, Any]:
+             baseline: Path, trainer: Any = None,
+             programs: dict[str, Any] | None = None) -> tuple[Path, Any]:
     from train import rlhf
 
     out = root / name
@@ -160,7 +162,7 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str
         rcfg = dataclasses.replace(rcfg, dataset=str(large), labels=str(
             large / "labels" / f"sim_s{rcfg.seed}.jsonl"))
     _log(f"{name}: {n_pairs} pairs, variant {variant}")
-    _, trainer = rlhf.run(rcfg, out, trainer)
+    _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
 
 
@@ -172,13 +174,10 @@ def final_policy(run: Path) -> Path:
     return run / "sac" if (run / "sac").exists() else run
 
 
-def assess(cfg: PaperConfig, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
-    """Assess every policy (cached in ``assess/<name>.json``) and keep 4 episodes each."""
-    from eval.assess import AssessConfig, Assessor
-
-    assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
-                                              n_trials=cfg.trials, n_rated=cfg.rated_episodes))
-    results = {}
+def assess(assessor: Any, policies: dict[str, Path | None], root: Path,
+           results: dict[str, Any]) -> dict[str, Any]:
+    """Assess policies into ``results`` (cached in ``assess/<name>.json``); keep 4
+    episodes of each for the frame strips and videos."""
     for name, run in policies.items():
         cache = root / "assess" / f"{name}.json"
         if cache.exists():
@@ -239,7 +238,7 @@ POLICY_LABELS = {
     "baseline": "Without human feedback (SAC, hand-coded reward)",
     "rlhf_small": "RLHF, 100 preferences (paper's method)",
     "rlhf_large": "RLHF, 1000 preferences (paper's method)",
-    "ours": "Ours: RLHF fine-tuning, hand-coded + learned reward, 2 rounds",
+    "ours": "Ours: RLHF as fine-tuning of the baseline, hand-coded + learned reward",
     "scripted": "Scripted pick-and-place (reference, not learned)",
 }
 
@@ -250,8 +249,8 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     base = results["baseline"]
     b20 = base["trials"]["successes"], base["trials"]["n"]
     bN = _count(base)
-    header = ["policy", "paper (20 trials)", "20 trials", "1000 episodes (95% CI)",
-              "z-test vs baseline, 20 trials", "z-test, 1000"]
+    header = ["policy", "paper (20 trials)", f"{b20[1]} trials", f"{bN[1]} episodes (95% CI)",
+              f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}"]
     rows, stats = [], {}
     for name, res in results.items():
         t = res["trials"]
@@ -281,8 +280,9 @@ def _count(res: dict[str, Any]) -> tuple[int, int]:
 
 
 def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    # The paper rated one RLHF policy; its number stands beside both of ours.
     paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
-        "rlhf"]}
+        "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
     base = results["baseline"]["humanness"]["ratings"]
     header = ["policy", "paper mean (sd)", "simulated raters mean (sd), n",
               "Student t vs baseline", "Welch t vs baseline", "rater score"]
@@ -317,7 +317,7 @@ def table_behaviour(results: dict[str, Any]) -> tuple[list[str], list[list[str]]
     for name, res in results.items():
         b = res["behaviour"]
         rows.append([POLICY_LABELS.get(name, name)] + [
-            fmt.format(b[k]) if k in b and np.isfinite(b[k]) else "-" for k, _, fmt in keys])
+            fmt.format(b[k]) if _finite(b.get(k)) else "-" for k, _, fmt in keys])
     return header, rows
 
 
@@ -376,10 +376,13 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
     for name, run in runs.items():
         for mpath in sorted(run.glob("**/reward_model/metrics.json")):
             m = json.loads(mpath.read_text())
-            n_pairs = m.get("n_pairs", m.get("pairs_total", "?"))
+            n_pairs = m.get("labels", {}).get("strict", "?")
             paper_acc = {"rlhf_small": PAPER["classifier_accuracy"][100],
                          "rlhf_large": PAPER["classifier_accuracy"][1000]}.get(name)
-            ceiling = m.get("val_oracle_accuracy", m.get("oracle_accuracy"))
+            agreement = sorted((mpath.parent.parent / "dataset" / "eval").glob(
+                "sim_agreement_s*.json"))
+            ceiling = (json.loads(agreement[0].read_text()).get("agreement_ceiling")
+                       if agreement else None)
             acc_rows.append([
                 f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
                 f"{paper_acc:.1%}" if paper_acc else "-",
@@ -452,8 +455,12 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
     return md_path, html_path
 
 
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and bool(np.isfinite(x))
+
+
 def _pct(x: Any) -> str:
-    return f"{float(x):.1%}" if isinstance(x, (int, float)) and np.isfinite(x) else "-"
+    return f"{float(x):.1%}" if _finite(x) else "-"
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -469,20 +476,35 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             "rlhf_large": root / "rlhf_large"}
     if not cfg.skip_ours:
         runs["ours"] = root / "ours"
+    from eval.assess import AssessConfig, Assessor
+
+    assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
+                                              n_trials=cfg.trials, n_rated=cfg.rated_episodes))
+    results: dict[str, Any] = {}
+    # Each policy is assessed as soon as it exists, so a run cut short still reports
+    # what it finished (re-running, or --render_only, completes the report).
     if not cfg.render_only:
         shared = trainer = shared_trainer(cfg)
-        baseline = train_baseline(cfg, root, preset, trainer)
-        runs["baseline"] = baseline
+        runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
+        assess(assessor, {"baseline": baseline}, root, results)
+        programs: dict[str, Any] = {}
         _, trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline,
-                              trainer)
+                              trainer, programs)
+        assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
         _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper", baseline,
-                              trainer)
+                              trainer, programs)
+        assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
         if not cfg.skip_ours:
             run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune", baseline,
-                     trainer if shared is not None else None)
-    policies: dict[str, Path | None] = {name: final_policy(run) for name, run in runs.items()}
-    policies["scripted"] = None
-    results = assess(cfg, policies, root)
+                     trainer if shared is not None else None, programs)
+            assess(assessor, {"ours": final_policy(runs["ours"])}, root, results)
+    policies: dict[str, Path | None] = {
+        name: final_policy(run) for name, run in runs.items()
+        if (root / "assess" / f"{name}.json").exists() or (final_policy(run) / "DONE").exists()
+        or (final_policy(run) / "eval.json").exists()}
+    if cfg.include_scripted:
+        policies["scripted"] = None
+    assess(assessor, policies, root, results)
     wall = time.perf_counter() - t0
     timing = root / "timing.json"
     if cfg.render_only and timing.exists():

@@ -112,9 +112,14 @@ def _log(msg: str) -> None:
 
 
 def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
-                  previous_policy: Path | None) -> Path:
-    """Trajectories of a stochastic policy into ``round_dir/dataset`` (or the given one)."""
-    from train.collect import collect
+                  previous_policy: Path | None, programs: dict[str, Any] | None = None
+                  ) -> Path:
+    """Trajectories of a stochastic policy into ``round_dir/dataset`` (or the given one).
+
+    ``programs`` keeps the compiled collection rollout for the next call (another run
+    of the same env config collects without compiling again).
+    """
+    from train.collect import collect, make_rollout
     from train.dataset import save_dataset
 
     if cfg.dataset and round_idx == 0:
@@ -130,7 +135,13 @@ def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
         # reward model learns to rank what this policy does.
         ccfg = dataclasses.replace(ccfg, frac_sac=0.6, frac_scripted=0.25, frac_random=0.05,
                                    frac_push=0.10, sac_run=str(previous_policy))
-    ds = collect(ccfg, log=_log)
+    rollout = None
+    if programs is not None and previous_policy is None:  # SAC sources: compiled per run
+        key = ("collect", cfg.env)
+        if key not in programs:
+            programs[key] = make_rollout(CupPlacementEnv(cfg.env))
+        rollout = programs[key]
+    ds = collect(ccfg, log=_log, rollout=rollout)
     save_dataset(ds, out)
     _log(f"collect: {ds.n} trajectories -> {out}")
     return out
@@ -251,11 +262,13 @@ def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ driver
-def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> tuple[dict[str, Any], Any]:
+def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
+        programs: dict[str, Any] | None = None) -> tuple[dict[str, Any], Any]:
     """All configured stages and rounds in ``run_dir``.
 
     Returns the final eval (empty if not run) and the SAC trainer, whose compiled
-    programs another run with the same SAC config and reward architecture reuses.
+    programs another run with the same SAC config and reward architecture reuses;
+    ``programs`` likewise carries compiled collection rollouts between runs.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     rd.write_json_atomic(run_dir / "rlhf_config.json", cli.to_dict(cfg))
@@ -269,7 +282,7 @@ def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None) -> tuple[dict[str, 
         rdir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         if "collect" in cfg.stages or cfg.dataset or (rdir / "dataset").exists():
-            datasets.append(stage_collect(cfg, rdir, r, policy))
+            datasets.append(stage_collect(cfg, rdir, r, policy, programs))
         if "label" in cfg.stages or cfg.labels or datasets:
             labels.append(stage_label(cfg, datasets[-1], r) if "label" in cfg.stages
                           else Path(cfg.labels or datasets[-1] / "labels"))
