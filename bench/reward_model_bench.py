@@ -160,12 +160,14 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
     test_table = pair_table(test_labels, test.ids)
     oracle = np.asarray([scores.by_id()[t] for t in test.ids])
     ceiling_test = _oracle(test_table, oracle)
+    traj_ceiling = _traj_oracle(test_table, oracle)
     expected = expected_agreement(scores, test_pairs, pool)["ceiling"]
     hand_stats = hand_step_stats(ds.arrays)
     print(f"dataset {cfg.dataset}: {ds.n} trajectories, T={ds.horizon}, obs "
           f"{ds.arrays['obs'].shape[-1]}; test: {len(test_pairs)} pairs, "
           f"{int(test_table.strict.sum())} strict labels; raters' ceiling on them "
-          f"{ceiling_test:.3f} (pool expectation {expected:.3f})")
+          f"{ceiling_test:.3f} (pool expectation {expected:.3f}); per-trajectory ceiling "
+          f"{traj_ceiling:.3f}")
     results = []
     by_id = scores.by_id()
     for n in cfg.sizes:
@@ -199,7 +201,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
                         "test_accuracy": ev["accuracy"], "test_ceiling": ceiling_test,
                         "expected_ceiling": expected, "best_epoch": m["best_epoch"],
                         "seconds": time.perf_counter() - t0,
-                        "traj_accuracy": ev.get("traj_accuracy")})
+                        "traj_accuracy": ev.get("traj_accuracy"), "traj_ceiling": traj_ceiling})
                     print(f"  {n} pairs {mode} x{ens} seed {seed}: val {m['val_accuracy']:.3f} "
                           f"test {ev['accuracy']:.3f}", flush=True)
     rows = []
@@ -210,13 +212,28 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
                 rs = [r for r in results if (r["pairs"], r["mode"], r["ensemble"]) == key]
                 va = np.asarray([r["val_accuracy"] for r in rs])
                 te = np.asarray([r["test_accuracy"] for r in rs])
+                tj = np.asarray([r["traj_accuracy"] for r in rs
+                                 if r["traj_accuracy"] is not None], np.float64)
                 rows.append([
                     f"{n} ({2 * n} prefs)", mode, ens, f"{PAPER.get(n, float('nan')):.3f}",
                     f"{va.mean():.3f} ± {va.std():.3f}", f"{te.mean():.3f} ± {te.std():.3f}",
-                    f"{ceiling_test:.3f}", f"{(te.mean() - 0.5) / (ceiling_test - 0.5):.0%}"])
+                    f"{ceiling_test:.3f}", f"{(te.mean() - 0.5) / (ceiling_test - 0.5):.0%}",
+                    f"{tj.mean():.3f} / {traj_ceiling:.3f}" if tj.size else "-"])
     print_table(["training pairs", "mode", "ens", "paper", "val acc", "test acc",
-                 "ceiling", "of the way to ceiling"], rows)
+                 "ceiling", "of the way to ceiling", "per-traj test acc / ceiling"], rows)
     return results
+
+
+def _traj_oracle(table: Any, scores: np.ndarray) -> float:
+    """Per-trajectory ceiling: call a trajectory "preferred" iff its noise-free score is
+    above the median, scored against the labels' booleans (the paper's per-trajectory
+    view). Below 0.75 even for noise-free labels: the partner is unknown."""
+    strict = table.strict
+    med = np.median(scores)
+    want = table.target[strict] > 0.5
+    hits = np.concatenate([(scores[table.left[strict]] > med) == want,
+                           (scores[table.right[strict]] > med) == ~want])
+    return float(hits.mean())
 
 
 def _oracle(table: Any, scores: np.ndarray) -> float:

@@ -11,16 +11,21 @@ What it does, and why:
   ``include_ties`` (then their target is 0.5, B-Pref's "equally preferable"). The paper
   dropped them and found that better.
 * **Split by pair, seeded.** All answers about one pair go to the same side, so a pair
-  labelled by several raters cannot leak from training into validation.
+  labelled by several raters cannot leak from training into validation. With an
+  ensemble (default 5 members) the split is cross-validation: member m validates on
+  fold m and trains on the rest, so the ensemble uses every label and every label gets
+  an out-of-fold prediction (the held-out accuracy is over all labels, not a 20 %
+  slice: with the paper's 50 pairs a single split validates on 10 pairs).
 * **Whole epochs are one jitted call** (``lax.scan`` over shuffled minibatches of pairs);
   Python only decides early stopping between epochs.
 * **Early stopping on validation loss** (per ensemble member, best weights kept),
   decoupled weight decay (``optax.adamw`` on kernels: L2 that does not fight Adam's
   per-parameter scaling), and an optional bootstrap resample per member.
 * **Held-out accuracy on pairs**: for each strict held-out pair, is the trajectory with
-  the higher (normalised ensemble) logit the one the labeller preferred? This is exactly
-  the ordering SAC's return will follow. The classifier mode also reports the paper's
-  per-trajectory accuracy (``sigmoid(logit) > 0.5`` vs the boolean).
+  the higher logit the one the labeller preferred? (Out-of-fold member with
+  cross-validation, the normalised ensemble, i.e. the ordering SAC's return follows,
+  with one split; ``test_*`` metrics always use the ensemble.) The classifier mode also
+  reports the paper's per-trajectory accuracy (``sigmoid(logit) > 0.5`` vs the boolean).
 * **Reward normalisation** (``NormStats``): each member's step score is standardised
   over all steps of the dataset, the member average is then mapped onto the mean/std
   of the hand-coded reward's per-step total over the same steps (when the dataset
@@ -671,6 +676,8 @@ def train_reward_model(
     metrics: dict[str, Any] = {
         "mode": config.mode, "n_trajectories": n, "horizon": horizon, "obs_size": d,
         "action_size": a_size, "labels": dict(table.counts),
+        # The paper counts a strict pair as two preferences (one per trajectory).
+        "n_pairs": len(set(table.pair_ids)), "n_preferences": 2 * int(table.strict.sum()),
         "cv_folds": config.folds,
         "train_rows": int(len(train_rows)), "val_rows": int(len(val_rows)),
         "epochs_run": n_epochs, "best_epoch": best_epoch,
