@@ -43,6 +43,7 @@ class PaperConfig:
     name: str = "paper"
     baseline_run: str = ""  # reuse a trained baseline run directory
     skip_ours: bool = False
+    skip_small: bool = False  # leave out the 100-preference model (short GPU budgets)
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -488,9 +489,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
         assess(assessor, {"baseline": baseline}, root, results)
         programs: dict[str, Any] = {}
-        _, trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline,
-                              trainer, programs)
-        assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
+        if not cfg.skip_small:
+            _, trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper",
+                                  baseline, trainer, programs)
+            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
         _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper", baseline,
                               trainer, programs)
         assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
