@@ -11,14 +11,16 @@ ARGS   ?=
 export MUJOCO_GL ?= egl
 export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
 
-.PHONY: help install test lint video train-baseline train-rlhf collect label-sim label evaluate paper bench clean
+.PHONY: help install test lint video videos train-baseline train-rlhf collect label-sim label evaluate paper bench clean
 
 help:
 	@echo "make train-baseline   SAC on the hand-coded reward   (PRESET=cpu|gpu)"
 	@echo "make train-rlhf       dataset -> labels -> reward model -> SAC -> eval"
 	@echo "make paper            the whole study and its report"
 	@echo "make test             the test suite (what CI runs)"
-	@echo "make video | collect | label-sim | label | evaluate | bench | lint"
+	@echo "make collect label-sim   the paper's two preference datasets (simulated raters)"
+	@echo "make label ARGS=--dataset=datasets/pref50   the labelling page for people"
+	@echo "make video | videos | evaluate ARGS=--run_dir=... | bench | lint"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,11 +44,18 @@ video: $(VENV)/.installed
 train-baseline: $(VENV)/.installed
 	$(PY) -m train.baseline --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
 
+# The paper's two dataset sizes: 100 trajectories / 50 pairs (100 preferences) and
+# 1000 trajectories / 500 pairs (1000 preferences).
 collect: $(VENV)/.installed
-	$(PY) -m train.collect --preset=$(PRESET) $(ARGS)
+	$(PY) -m train.collect --preset=$(PRESET) --out=datasets/pref50 --n_trajectories=100 --seed=1 --skip_existing=true $(ARGS)
+	$(PY) -m train.collect --preset=$(PRESET) --out=datasets/pref500 --n_trajectories=1000 --seed=0 --skip_existing=true $(ARGS)
 
-label-sim: $(VENV)/.installed
-	$(PY) -m train.label_sim --preset=$(PRESET) $(ARGS)
+label-sim: collect
+	$(PY) -m train.label_sim --preset=$(PRESET) --dataset=datasets/pref50 --n_pairs=50 --skip_existing=true $(ARGS)
+	$(PY) -m train.label_sim --preset=$(PRESET) --dataset=datasets/pref500 --n_pairs=500 --skip_existing=true $(ARGS)
+
+videos: $(VENV)/.installed
+	$(PY) -m train.videos --preset=$(PRESET) --dataset=datasets/pref50 $(ARGS)
 
 label: $(VENV)/.installed
 	$(PY) -m train.label_server $(ARGS)

@@ -377,13 +377,16 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
     for name, run in runs.items():
         for mpath in sorted(run.glob("**/reward_model/metrics.json")):
             m = json.loads(mpath.read_text())
-            n_pairs = m.get("labels", {}).get("strict", "?")
+            n_pairs = m.get("n_pairs", m.get("labels", {}).get("strict", "?"))
             paper_acc = {"rlhf_small": PAPER["classifier_accuracy"][100],
                          "rlhf_large": PAPER["classifier_accuracy"][1000]}.get(name)
+            # The raters' own agreement with their noise-free score on the same
+            # held-out pairs; else the pool's expected agreement on the dataset.
+            ceiling = m.get("val_oracle_accuracy")
             agreement = sorted((mpath.parent.parent / "dataset" / "eval").glob(
                 "sim_agreement_s*.json"))
-            ceiling = (json.loads(agreement[0].read_text()).get("agreement_ceiling")
-                       if agreement else None)
+            if ceiling is None and agreement:
+                ceiling = json.loads(agreement[0].read_text()).get("agreement_ceiling")
             acc_rows.append([
                 f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
                 f"{paper_acc:.1%}" if paper_acc else "-",

@@ -177,7 +177,9 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
     if (out / "reward_model.json").exists():
         _log(f"reward: {out} exists, kept")
         return out
-    obs, actions, ids, all_labels, hand = [], [], [], [], []
+    from train.raters import score_dataset
+
+    obs, actions, ids, all_labels, hand, oracle = [], [], [], [], [], []
     for r, (dpath, lpath) in enumerate(zip(datasets, labels, strict=True)):
         ds = load_dataset(dpath)
         # Round r's ids t00007 / p00003 become t{r}00007 / p{r}00003: unique across
@@ -190,9 +192,11 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
             all_labels.append(dataclasses.replace(
                 lab, pair_id=renum(lab.pair_id), left=renum(lab.left), right=renum(lab.right)))
         hand.append(ds.arrays)
+        oracle.append(score_dataset(ds).total)  # for the raters' ceiling on held-out pairs
     stats = hand_step_stats(hand[0])
     result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
-                                all_labels, cfg.reward, hand_stats=stats, log=_log)
+                                all_labels, cfg.reward, hand_stats=stats,
+                                oracle_scores=np.concatenate(oracle), log=_log)
     save_reward_model(out, result)
     m = result.metrics
     _log(f"reward: val accuracy {m.get('val_accuracy', float('nan')):.3f} -> {out}")
