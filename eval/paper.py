@@ -209,7 +209,6 @@ def render_media(cfg: PaperConfig, root: Path, results: dict[str, Any]) -> None:
         video = root / "media" / f"{name}.mp4"
         frame_strip(data["qpos"][0], data["goal_pos"][0], cfg.env, strip)
         write_policy_video(data["qpos"], data["goal_pos"], cfg.env, video)
-        res["strip"], res["video"] = str(strip), str(video)
 
 
 def frame_strip(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig, path: Path,
@@ -414,13 +413,13 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
     ]
     for caption, path in figures:
         blocks.append(("img", (caption, path.relative_to(root))))
-    for name, res in results.items():
-        if res.get("strip"):
+    for name in results:
+        strip, video = media / f"{name}_strip.png", media / f"{name}.mp4"
+        if strip.exists():
             blocks.append(("img", (f"{POLICY_LABELS.get(name, name)}: one rollout",
-                                   Path(res["strip"]).relative_to(root))))
-        if res.get("video") and Path(res["video"]).exists():
-            blocks.append(("video", (POLICY_LABELS.get(name, name),
-                                     Path(res["video"]).relative_to(root))))
+                                   strip.relative_to(root))))
+        if video.exists():
+            blocks.append(("video", (POLICY_LABELS.get(name, name), video.relative_to(root))))
     blocks += [("h2", "Configuration"), ("pre", json.dumps(cli.to_dict(cfg), indent=1)),
                ("h2", "Versions"), ("pre", json.dumps(vers, indent=1))]
     md_lines, html_parts = [], []

@@ -1,0 +1,93 @@
+"""The whole study end to end at toy size: `make paper`'s driver, then its report.
+
+One run covers the baseline, both paper-style RLHF runs, the fine-tuning variant, the
+assessment of every policy (and the scripted reference) and the report, with every
+SAC run on one compiled program.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from eval import paper
+from train import cli, rlhf
+
+TOY = [
+    "--env.episode_length=50", "--small_pairs=4", "--large_pairs=8", "--eval_episodes=16",
+    "--rated_episodes=6", "--trials=5", "--collect_batch=16",
+    "--baseline_sac.num_timesteps=2048", "--baseline_sac.num_evals=2",
+    "--rlhf_sac.num_timesteps=1024", "--rlhf_sac.num_evals=1",
+    "--finetune_sac.num_timesteps=1024", "--finetune_sac.num_evals=1",
+    "--baseline_sac.min_replay_size=256", "--rlhf_sac.min_replay_size=256",
+    "--finetune_sac.min_replay_size=256",
+]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    results = paper.main(["--preset=cpu", f"--run_root={root}", *TOY])
+    return root / "paper", results
+
+
+def test_every_policy_is_assessed(study):
+    root, results = study
+    assert set(results) == {"baseline", "rlhf_small", "rlhf_large", "ours", "scripted"}
+    for name, res in results.items():
+        s = res["success"]
+        assert s["n_episodes"] == 16 and 0.0 <= s["success_rate"] <= 1.0, name
+        assert res["trials"]["n"] == 5
+        assert all(1 <= r <= 5 for r in res["humanness"]["ratings"])
+        assert len(res["humanness"]["ratings"]) == 6
+    # The scripted controller is the humanlike, successful reference.
+    assert results["scripted"]["success"]["success_rate"] >= 0.8
+    assert results["scripted"]["humanness"]["mean"] > results["baseline"]["humanness"]["mean"]
+
+
+def test_report_has_the_tables_and_figures(study):
+    root, _ = study
+    md = (root / "report.md").read_text()
+    for heading in ("Table I: task success", "Table II: humanness", "held-out accuracy",
+                    "How each policy moved the cup", "Versions"):
+        assert heading in md
+    assert "85%" in md and "1.21 (0.41)" in md  # the paper's numbers stand beside ours
+    html = (root / "report.html").read_text()
+    assert "<table>" in html and "<img" in html and "<video" in html
+    for name in ("baseline", "rlhf_small", "rlhf_large", "ours", "scripted"):
+        assert (root / "media" / f"{name}_strip.png").stat().st_size > 1000
+    stats = json.loads((root / "results.json").read_text())["stats"]
+    assert set(stats["table_one"]) == {"rlhf_small", "rlhf_large", "ours", "scripted"}
+
+
+def test_stages_wrote_their_outputs(study):
+    root, _ = study
+    for run in ("rlhf_small", "rlhf_large"):
+        assert (root / run / "dataset" / "manifest.json").exists()
+        assert any((root / run / "dataset" / "labels").glob("sim_*.jsonl"))
+        assert (root / run / "reward_model" / "accuracy.png").exists()
+        assert (root / run / "sac" / "DONE").exists()
+    # Fine-tuning starts from the baseline's policy, recorded in its run config.
+    cfg = json.loads((root / "ours" / "sac" / "config.json").read_text())
+    assert cfg["extra"]["init_from"].endswith("baseline")
+
+
+def test_rerun_continues_without_retraining(study):
+    root, _ = study
+    mtime = (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime
+    results = paper.main(["--preset=cpu", f"--run_root={root.parent}", "--render=false",
+                          *TOY])
+    assert (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime == mtime
+    assert set(results) >= {"baseline", "ours"}
+
+
+def test_rlhf_config_errors_name_the_problem():
+    with pytest.raises(cli.ConfigError, match="baseline_run"):
+        rlhf.RLHFConfig(variant="finetune")
+    with pytest.raises(cli.ConfigError, match="unknown stage"):
+        rlhf.RLHFConfig(stages=("collect", "train"))
+    with pytest.raises(cli.ConfigError, match="variant"):
+        rlhf.RLHFConfig(variant="magic")
+    with pytest.raises(cli.ConfigError, match="unknown option --n_pear"):
+        cli.parse_config(["--n_pear=3"], rlhf.PRESETS)
