@@ -13,7 +13,8 @@ replaces the driver, PureJaxRL style:
   env/batch axis, parameters and optimiser states are replicated, and XLA inserts
   the gradient all-reduce.  The same program runs on 1 CPU, 1 GPU or N devices, and
   its result does not depend on the device count, up to the order of float sums
-  (see `EnvMajorReplay`).
+  (see `EnvMajorReplay`).  After `train.distributed.initialize` ``jax.devices()``
+  lists every process's devices, so the same mesh spans hosts (docs/MULTIHOST.md).
 * Reward-params protocol (docs/INTERFACES.md): every jitted function takes
   ``reward_params`` as an argument and rebinds the env inside the trace, so a new
   reward (a retrained preference model) reuses the compiled program.
@@ -26,6 +27,8 @@ buffer and env states, so ``resume`` continues exactly where the run stopped.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -47,6 +50,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from eval import evaluate as ev
+from train import distributed as dist
 from train import run_dir as rd
 
 PyTree = Any
@@ -824,14 +828,22 @@ def train(
         _check_init_from(Path(init_from), cfg, env)
     reward_params = ev.reward_params_of(env)
     run_path = Path(run_dir) if run_dir is not None else None
+    # Multi-process (train/distributed.py): every process runs this loop on one shared
+    # run directory; all take part in checkpoint saves, process 0 alone writes files.
+    primary = dist.is_primary()
+    log_path = run_path if primary else None
+    verbose = verbose and primary
     description = _run_description(env, cfg, extra_config)
+    digest = hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode())
+    dist.agree(f"run_dir={run_path and run_path.absolute()} resume={resume} "
+               f"config={digest.hexdigest()[:12]}", "the run (directory, resume, config hash)")
     ckpts: rd.Checkpoints | None = None
     if run_path is not None:
         if resume:
             rd.check_resume_config(run_path, description, _RESUME_KEYS)
-        elif (run_path / rd.CONFIG_FILE).exists():
+        elif dist.any_process((run_path / rd.CONFIG_FILE).exists()):  # before anyone writes
             raise rd.RunDirError(f"{run_path} already holds a run; resume it or pick a new dir")
-        else:
+        elif primary:
             run_path.mkdir(parents=True, exist_ok=True)
             rd.write_json_atomic(run_path / rd.CONFIG_FILE, description)
         ckpts = rd.Checkpoints(run_path, max_to_keep=cfg.keep_checkpoints)
@@ -848,7 +860,8 @@ def train(
         assert ckpts is not None and run_path is not None
         last_ckpt = ckpts.latest_step()
         if last_ckpt is None:  # killed before its first checkpoint: start over
-            rd.truncate_metrics(run_path, -1)
+            if primary:
+                rd.truncate_metrics(run_path, -1)
             resume = False
             if verbose:
                 print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
@@ -857,7 +870,9 @@ def train(
     if resume:
         assert ckpts is not None and run_path is not None
         state = _restore_state(ckpts, state, cfg.checkpoint_replay)
-        history = rd.truncate_metrics(run_path, int(state.training.env_steps))
+        steps = int(state.training.env_steps)
+        history = rd.truncate_metrics(run_path, steps) if primary else [
+            r for r in rd.read_metrics(run_path) if r.get("step", 0) <= steps]
         wall_offset = max((r.get("walltime", 0.0) for r in history), default=0.0)
         if verbose:
             print(f"[sac] resumed {run_path} at step {int(state.training.env_steps):,} "
@@ -870,8 +885,8 @@ def train(
         rec["walltime"] = time.perf_counter() - t_start
         rec["time/compile_s"] = compile_s
         history.append(rec)
-        if run_path is not None:
-            rd.append_metrics(run_path, rec)
+        if log_path is not None:
+            rd.append_metrics(log_path, rec)
 
     total = trainer.total_steps
     loop_start = time.perf_counter()
@@ -886,8 +901,8 @@ def train(
             epoch_s = time.perf_counter() - t0
             msg = _nonfinite_message(m, epoch, start_step, trainer, last_ckpt, run_path)
             if msg is not None:
-                if run_path is not None:
-                    rd.append_metrics(run_path, {"event": "non_finite", "step": start_step,
+                if log_path is not None:
+                    rd.append_metrics(log_path, {"event": "non_finite", "step": start_step,
                                                  "epoch": epoch + 1, "message": msg})
                 raise NonFiniteError(msg)
             step = int(state.training.env_steps)
@@ -904,9 +919,9 @@ def train(
                     record["checkpoint"] = step
             record["walltime"] = wall_offset + time.perf_counter() - t_start
             history.append(record)
-            if run_path is not None:
-                rd.append_metrics(run_path, record)
-                rd.plot_curves(run_path, history)
+            if log_path is not None:
+                rd.append_metrics(log_path, record)
+                rd.plot_curves(log_path, history)
             epochs_done += 1
             if verbose:
                 eta = (time.perf_counter() - loop_start) / epochs_done * (
