@@ -171,7 +171,9 @@ class CupPlacementEnv(Env):
     ) -> None:
         self.config = config
         self.mj_model = load_mj_model(config)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        # This process's own device: under jax.distributed, jax.devices()[0] may belong
+        # to another host, and a closed-over array there cannot be compiled here.
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.reward_fn: RewardFn = reward_fn if reward_fn is not None else HandCodedReward(
             config.reward)
         self._reward_params = (self.reward_fn.init_params() if reward_params is None

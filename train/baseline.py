@@ -22,6 +22,7 @@ from typing import Any
 
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from train import cli, sac
+from train import distributed as dist
 from train import run_dir as rd
 
 
@@ -71,8 +72,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Train, evaluate, write eval.json; returns its contents."""
     cfg, extra = parse_args(sys.argv[1:] if argv is None else argv)
     resume = extra.get("resume")
-    run_path = Path(resume) if resume else rd.new_run_dir(extra.get("run_root", "runs"),
-                                                          f"baseline-{extra['preset']}")
+    # The same new directory on every process of a multi-host run (docs/MULTIHOST.md).
+    run_path = Path(resume) if resume else dist.shared_run_dir(
+        extra.get("run_root", "runs"), f"baseline-{extra['preset']}")
     return run(cfg, run_path, preset=extra["preset"], resume=bool(resume))
 
 
@@ -118,7 +120,8 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
             cfg.sac.deterministic_eval, cfg.eval_seed, video_path=run / "eval.mp4",
             video_episodes=cfg.video_episodes)
         out["video_path"] = vid.video_path
-    rd.write_json_atomic(run / "eval.json", out)
+    if dist.is_primary():
+        rd.write_json_atomic(run / "eval.json", out)
     lo, hi = final.success_ci95
     print(
         f"[baseline] {final.n_episodes} eval episodes: success {final.success_rate:.1%} "
