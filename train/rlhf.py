@@ -310,8 +310,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if extra.get("run_dir"):
         run_dir = Path(extra["run_dir"])
     else:
-        run_dir = rd.new_run_dir(extra.get("run_root", "runs"),
-                                 f"rlhf-{cfg.n_pairs}-{cfg.variant}")
+        from train import distributed as dist
+
+        run_dir = dist.shared_run_dir(extra.get("run_root", "runs"),
+                                      f"rlhf-{cfg.n_pairs}-{cfg.variant}")
     _log(f"run directory {run_dir}")
     return run(cfg, run_dir)[0]
 
