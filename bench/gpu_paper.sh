@@ -13,3 +13,6 @@ timeout ${PAPER_S:-540} python -m eval.paper --preset=gpu --run_root=/tmp/runs -
 echo "paper wall: $(( $(date +%s) - start )) s"
 cd /tmp/runs && tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz \
   --exclude=videos paper && ls -la $OUT
+# The baseline's checkpoint too, so a later call can fine-tune from it (left out by the
+# device tool if it exceeds 16 MB).
+tar czf $OUT/baseline_run.tgz -C /tmp/runs/paper baseline 2>/dev/null && ls -la $OUT/baseline_run.tgz
