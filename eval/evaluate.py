@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -28,11 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval.stats import wilson_interval  # re-exported: ev.wilson_interval
+
 PyTree = Any
 PolicyFn = Callable[[PyTree, jax.Array, jax.Array, bool], jax.Array]
 RolloutFn = Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
-
-_Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
 
 # --------------------------------------------------------------------------------------
@@ -65,24 +64,6 @@ def resolve_episode_length(env: Any, episode_length: int | None) -> int:
     raise ValueError(
         f"{type(env).__name__} has no config.episode_length; pass episode_length explicitly"
     )
-
-
-# --------------------------------------------------------------------------------------
-# Statistics
-# --------------------------------------------------------------------------------------
-def wilson_interval(successes: float, n: int, z: float = _Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion.
-
-    Chosen over the normal (Wald) interval because it stays inside [0, 1] and keeps
-    its coverage at rates near 0 or 1, which is where a good policy lives.
-    """
-    if n <= 0:
-        return (float("nan"), float("nan"))
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 @dataclasses.dataclass(frozen=True)

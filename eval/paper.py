@@ -275,8 +275,7 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
 
 def _count(res: dict[str, Any]) -> tuple[int, int]:
     s = res["success"]
-    n = int(s["n_episodes"])
-    return int(round(s["success_rate"] * n)), n
+    return int(s["successes"]), int(s["n_episodes"])
 
 
 def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:

@@ -83,10 +83,14 @@ def t_tests(a: Sequence[float], b: Sequence[float]) -> TTest:
                                 float(b.mean()), float(b.std(ddof=1)), len(b))
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (sane at 0% and 100%)."""
+def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate; (nan, nan) for no episodes.
+
+    Chosen over the normal (Wald) interval because it stays inside [0, 1] and keeps
+    its coverage at rates near 0 or 1, which is where a good policy lives.
+    """
     if n <= 0:
-        raise ValueError("wilson_interval needs n > 0")
+        return (float("nan"), float("nan"))
     p = successes / n
     denom = 1 + z**2 / n
     centre = (p + z**2 / (2 * n)) / denom
