@@ -74,9 +74,11 @@ def scripted_success(config: EnvConfig, n: int, seed: int = 0) -> dict:
     ctl = ScriptedController(env)
     traj = make_rollout_fn(env, lambda s, k: ctl.act(s), n)(jax.random.PRNGKey(seed))
     success = np.asarray(traj["metrics/success"][:, -1])
+    from eval.stats import wilson_interval
+
     k, p = int(success.sum()), float(success.mean())
-    half = 1.96 * np.sqrt(p * (1 - p) / n)
-    return {"episodes": n, "successes": k, "success_rate": p, "ci95": [p - half, p + half],
+    return {"episodes": n, "successes": k, "success_rate": p,
+            "ci95": list(wilson_interval(k, n)),
             "mean_steps_to_success": float(np.argmax(
                 np.asarray(traj["metrics/success"]) > 0, axis=1)[success > 0].mean())}
 
