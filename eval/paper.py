@@ -490,17 +490,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
         assess(assessor, {"baseline": baseline}, root, results)
         programs: dict[str, Any] = {}
-        if not cfg.skip_small:
-            _, trainer = run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper",
-                                  baseline, trainer, programs)
-            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
+        # The 100-preference run goes last: it matters least, so a run cut short by a
+        # time limit loses it first.
         _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper", baseline,
                               trainer, programs)
         assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
         if not cfg.skip_ours:
-            run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune", baseline,
-                     trainer if shared is not None else None, programs)
+            _, ours_trainer = run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune",
+                                       baseline, trainer if shared is not None else None,
+                                       programs)
+            trainer = ours_trainer if shared is not None else trainer
             assess(assessor, {"ours": final_policy(runs["ours"])}, root, results)
+        if not cfg.skip_small:
+            run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline, trainer,
+                     programs)
+            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
     policies: dict[str, Path | None] = {
         name: final_policy(run) for name, run in runs.items()
         if (root / "assess" / f"{name}.json").exists() or (final_policy(run) / "DONE").exists()
@@ -508,6 +512,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if cfg.include_scripted:
         policies["scripted"] = None
     assess(assessor, policies, root, results)
+    results = {name: results[name] for name in [*runs, "scripted"] if name in results}
     wall = time.perf_counter() - t0
     timing = root / "timing.json"
     if cfg.render_only and timing.exists():
