@@ -5,7 +5,7 @@
 #   python -m eval.paper --preset=gpu --run_root=<unpacked root> --render_only=true
 set -u
 pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
-export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
+export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 start=$(date +%s)
 timeout ${PAPER_S:-540} python -m eval.paper --preset=gpu --run_root=/tmp/runs --render=false \

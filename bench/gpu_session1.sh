@@ -4,7 +4,7 @@
 # usage (on the device): bash bench/gpu_session1.sh  ($OUT receives the results)
 set -u
 pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
-export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
+export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python -m bench.env_throughput --batches=1024,4096,16384 --steps=100 --rewards=hand,learned \
   --scripted_episodes=1000 --out=$OUT/env_bench.json 2>&1 | grep -v -i warp

@@ -13,6 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from mjx_stretch import GL_DISABLED
 from mjx_stretch.env import EnvConfig, load_mj_model
 
 CAMERA = "scene"
@@ -39,7 +40,11 @@ def render_trajectory(
     model: mujoco.MjModel | None = None,
 ) -> np.ndarray:
     """Frames [T, H, W, 3] uint8 of one trajectory (qpos [T, nq], goal_pos [3])."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    gl = os.environ.get("MUJOCO_GL", "").lower().strip()
+    if gl in GL_DISABLED:
+        raise RuntimeError(f"rendering needs OpenGL but MUJOCO_GL={gl!r} (no libEGL was "
+                           "found when mjx_stretch was imported): install libegl1 and set "
+                           "MUJOCO_GL=egl, or render on another machine")
     model = model if model is not None else load_mj_model(config)
     qpos = np.asarray(qpos, dtype=np.float64)
     if qpos.ndim != 2 or qpos.shape[1] != model.nq:

@@ -77,7 +77,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(env_config: dict[str, Any], height: int, width: int, camera: str) -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from mjx_stretch.env import EnvConfig, load_mj_model
     from train.cli import override
 
