@@ -1,18 +1,41 @@
 #!/usr/bin/env bash
 # One device call: `make paper PRESET=gpu` without rendering (no EGL there), under a
-# wall-clock cap; the run directory, less checkpoints and trajectory arrays, comes
-# back as $OUT/paper_gpu.tgz.  Render and write the report on a CPU machine with
-#   python -m eval.paper --preset=gpu --run_root=<unpacked root> --render_only=true
+# wall-clock cap (PAPER_S seconds). What comes back in $OUT:
+#   paper_gpu.tgz     the run directory less checkpoints, datasets' trajectory arrays
+#                     and videos: enough for the report;
+#   state_<run>.tgz   each finished run's latest checkpoint, so a later call on a fresh
+#                     machine can go on (ours fine-tunes the baseline's).
+# A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
+# carry it, and call again with PAPER_ARGS="--policies=<what is left>"; the run root is
+# rebuilt from them first. Then, on a CPU machine, for strips, videos and the report:
+#   mkdir -p R && for f in .paper_state/*.tgz; do tar xzf $f -C R; done
+#   python -m eval.paper --preset=gpu --run_root=R --render_only=true
 set -u
 pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+mkdir -p /tmp/runs
+policies=""
+if ls .paper_state/*.tgz >/dev/null 2>&1; then
+  for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
+  # Keep what was assessed; redo the rest. Trajectory arrays do not travel, and ours
+  # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
+  finished() { [ -f "/tmp/runs/paper/assess/$1.json" ]; }
+  finished ours || rm -f /tmp/runs/paper/assess/rlhf_large.json
+  for p in baseline rlhf_large ours rlhf_small; do
+    if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
+  done
+  [ -n "$policies" ] || { echo "nothing left to train"; policies=",rlhf_small"; }
+  policies="--policies=${policies#,}"
+fi
 start=$(date +%s)
 timeout ${PAPER_S:-540} python -m eval.paper --preset=gpu --run_root=/tmp/runs --render=false \
-  ${PAPER_ARGS:-} 2>&1 | grep -v -i warp | grep -v "^\[rlhf\]   epoch" | tail -70
+  $policies ${PAPER_ARGS:-} 2>&1 | grep -v -i warp | grep -v "^\[rlhf\]   epoch" | tail -70
 echo "paper wall: $(( $(date +%s) - start )) s"
-cd /tmp/runs && tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz \
-  --exclude=videos paper && ls -la $OUT
-# The baseline's checkpoint too, so a later call can fine-tune from it (left out by the
-# device tool if it exceeds 16 MB).
-tar czf $OUT/baseline_run.tgz -C /tmp/runs/paper baseline 2>/dev/null && ls -la $OUT/baseline_run.tgz
+cd /tmp/runs || exit 1
+tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos paper
+for run in paper/baseline paper/*/sac paper/*/round*/sac; do
+  [ -d "$run/checkpoints" ] || continue
+  tar czf "$OUT/state_$(echo "$run" | tr / _).tgz" "$run/checkpoints" "$run/config.json"
+done
+ls -la $OUT

@@ -2,7 +2,7 @@
 
     python -m eval.paper --preset=cpu|gpu --run_root=runs [--name=paper]
         [--baseline_run=runs/...]   # reuse a trained baseline
-        [--skip_ours=true]          # only the paper's three policies
+        [--policies=baseline,rlhf_large]   # train only these in this call
 
 1. the baseline: SAC on the hand-coded reward (`train.baseline`);
 2. the paper's RLHF: preference classifiers on 50 and 500 simulated pairs (100 and
@@ -37,13 +37,19 @@ from mjx_stretch.env import EnvConfig
 from train import cli, sac
 from train import run_dir as rd
 
+# The 100-preference run goes last: it matters least, so a run cut short by a time
+# limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels).
+TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "rlhf_small")
+
 
 @dataclasses.dataclass(frozen=True)
 class PaperConfig:
     name: str = "paper"
     baseline_run: str = ""  # reuse a trained baseline run directory
-    skip_ours: bool = False
-    skip_small: bool = False  # leave out the 100-preference model (short GPU budgets)
+    # What this call trains and assesses, trained in the order of TRAIN_ORDER whatever
+    # the order here. A study can be split over several calls (machines with a time
+    # limit per command) that share one run root: a later call keeps what exists.
+    policies: str = "baseline,rlhf_large,ours,rlhf_small"
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -67,6 +73,14 @@ class PaperConfig:
                                   "--eval_episodes")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
+        unknown = set(self.policy_list) - set(TRAIN_ORDER)
+        if unknown or not self.policy_list:
+            raise cli.ConfigError(f"--policies must be a comma list of {TRAIN_ORDER}, got "
+                                  f"{self.policies!r}")
+
+    @property
+    def policy_list(self) -> tuple[str, ...]:
+        return tuple(p.strip() for p in self.policies.split(",") if p.strip())
 
 
 def cpu_config() -> PaperConfig:
@@ -84,7 +98,9 @@ def cpu_config() -> PaperConfig:
 def gpu_config() -> PaperConfig:
     """One H100: the real study. Every SAC run has 489 steps an epoch of 1024 envs, so
     all of them share one compiled program (`shared_trainer`)."""
-    base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1)
+    # One checkpoint a run (the latest), so a run directory travels in a few MB.
+    base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1,
+                               keep_checkpoints=1)
     return PaperConfig(
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
@@ -165,6 +181,32 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str
     _log(f"{name}: {n_pairs} pairs, variant {variant}")
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
+
+
+def existing_baseline(cfg: PaperConfig, root: Path, needed: bool) -> Path:
+    """The baseline of an earlier call (or ``--baseline_run``) when this one trains none."""
+    if cfg.baseline_run:
+        return Path(cfg.baseline_run)
+    out = root / "baseline"
+    if needed and not (out / "eval.json").exists():
+        raise cli.ConfigError(f"ours fine-tunes the baseline, and {out} holds no finished "
+                              "baseline: add baseline to --policies or give --baseline_run")
+    return out
+
+
+def record_call(root: Path, preset: str, call: dict[str, Any] | None) -> dict[str, Any]:
+    """Append this call's wall-clock and machine to ``timing.json``; the study's
+    wall-clock is the sum over the calls that trained (a report-only call adds none)."""
+    path = root / "timing.json"
+    timing = json.loads(path.read_text()) if path.exists() else {}
+    calls = timing.get("calls") or ([{"wall_s": timing["wall_s"], "policies": [],
+                                      "versions": {}}] if "wall_s" in timing else [])
+    if call is not None:
+        calls.append(call)
+    timing = {"preset": preset, "wall_s": sum(c["wall_s"] for c in calls), "calls": calls}
+    if call is not None:
+        rd.write_json_atomic(path, timing)
+    return timing
 
 
 def final_policy(run: Path) -> Path:
@@ -351,8 +393,13 @@ def versions() -> dict[str, str]:
 
 
 def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
-                 runs: dict[str, Path], wall_s: float, preset: str) -> tuple[Path, Path]:
-    """report.md and report.html side by side, from the same blocks."""
+                 runs: dict[str, Path], wall_s: float, preset: str,
+                 trained_on: Sequence[dict[str, Any]] = ()) -> tuple[Path, Path]:
+    """report.md and report.html side by side, from the same blocks.
+
+    ``trained_on``: the calls that trained (``timing.json``), whose machine the report
+    names - a report re-rendered on a CPU machine still says where the numbers came from.
+    """
     media = root / "media"
     media.mkdir(parents=True, exist_ok=True)
     figures = []
@@ -390,15 +437,21 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
                 f"{paper_acc:.1%}" if paper_acc else "-",
                 _pct(m.get("val_accuracy")), _pct(ceiling)])
     stats = {"table_one": t1s, "table_two": t2s}
+    vers = versions()
     rd.write_json_atomic(root / "results.json", {"results": results, "stats": stats,
                                                  "config": cli.to_dict(cfg),
-                                                 "versions": versions(), "wall_s": wall_s})
-    vers = versions()
+                                                 "versions": vers, "wall_s": wall_s,
+                                                 "calls": list(trained_on)})
+    trained = [c.get("versions") or {} for c in trained_on]
+    devices = sorted({f"{v['device']} ({v['backend']})" for v in trained if "device" in v})
+    where = ", ".join(devices) or f"{vers['device']} ({vers['backend']})"
+    n_calls = f" over {len(trained_on)} calls" if len(trained_on) > 1 else ""
     blocks: list[tuple[str, Any]] = [
         ("h1", "Reproducing 'RLHF for a Stretch RE1 cup task' in JAX"),
-        ("p", f"Preset `{preset}`; device {vers['device']} ({vers['backend']}); "
-              f"wall-clock {wall_s / 60:.1f} min for the whole study. People are "
-              "modelled by the simulated rater pool of docs/RATERS.md."),
+        ("p", f"Preset `{preset}`; trained on {where}; wall-clock {wall_s / 60:.1f} min "
+              f"for the whole study{n_calls}; this report written on {vers['device']} "
+              f"({vers['backend']}). People are modelled by the simulated rater pool of "
+              "docs/RATERS.md."),
         ("h2", "Table I: task success"),
         ("table", (t1h, t1r)),
         ("h2", "Table II: humanness (1-5)"),
@@ -420,7 +473,9 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
         if video.exists():
             blocks.append(("video", (POLICY_LABELS.get(name, name), video.relative_to(root))))
     blocks += [("h2", "Configuration"), ("pre", json.dumps(cli.to_dict(cfg), indent=1)),
-               ("h2", "Versions"), ("pre", json.dumps(vers, indent=1))]
+               ("h2", "Versions"),
+               ("pre", json.dumps({"training": trained[-1] if trained else vers,
+                                   "report": vers}, indent=1))]
     md_lines, html_parts = [], []
     for kind, value in blocks:
         if kind in ("h1", "h2"):
@@ -474,10 +529,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     root.mkdir(parents=True, exist_ok=True)
     _log(f"run directory {root} (re-running continues where it stopped)")
     t0 = time.perf_counter()
-    runs = {"baseline": root / "baseline", "rlhf_small": root / "rlhf_small",
-            "rlhf_large": root / "rlhf_large"}
-    if not cfg.skip_ours:
-        runs["ours"] = root / "ours"
+    runs = {name: root / name for name in ("baseline", "rlhf_small", "rlhf_large", "ours")}
+    wanted = cfg.policy_list
     from eval.assess import AssessConfig, Assessor
 
     assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
@@ -486,22 +539,24 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     # Each policy is assessed as soon as it exists, so a run cut short still reports
     # what it finished (re-running, or --render_only, completes the report).
     if not cfg.render_only:
+        if "baseline" not in wanted:
+            runs["baseline"] = baseline = existing_baseline(cfg, root, needed="ours" in wanted)
         shared = trainer = shared_trainer(cfg)
-        runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
-        assess(assessor, {"baseline": baseline}, root, results)
+        if "baseline" in wanted:
+            runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
+            assess(assessor, {"baseline": baseline}, root, results)
         programs: dict[str, Any] = {}
-        # The 100-preference run goes last: it matters least, so a run cut short by a
-        # time limit loses it first.
-        _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper", baseline,
-                              trainer, programs)
-        assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
-        if not cfg.skip_ours:
+        if "rlhf_large" in wanted:
+            _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper",
+                                  baseline, trainer, programs)
+            assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
+        if "ours" in wanted:
             _, ours_trainer = run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune",
                                        baseline, trainer if shared is not None else None,
                                        programs)
             trainer = ours_trainer if shared is not None else trainer
             assess(assessor, {"ours": final_policy(runs["ours"])}, root, results)
-        if not cfg.skip_small:
+        if "rlhf_small" in wanted:
             run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline, trainer,
                      programs)
             assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
@@ -513,15 +568,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         policies["scripted"] = None
     assess(assessor, policies, root, results)
     results = {name: results[name] for name in [*runs, "scripted"] if name in results}
-    wall = time.perf_counter() - t0
-    timing = root / "timing.json"
-    if cfg.render_only and timing.exists():
-        wall = json.loads(timing.read_text())["wall_s"]
-    else:
-        rd.write_json_atomic(timing, {"wall_s": wall, "preset": preset})
+    timing = record_call(root, preset, None if cfg.render_only else {
+        "wall_s": time.perf_counter() - t0, "policies": list(wanted), "versions": versions()})
+    wall = timing["wall_s"]
     if cfg.render or cfg.render_only:
         render_media(cfg, root, results)
-    md_path, html_path = write_report(root, cfg, results, runs, wall, preset)
+    md_path, html_path = write_report(root, cfg, results, runs, wall, preset,
+                                      trained_on=timing["calls"])
     _log(f"report: {md_path} and {html_path} ({wall / 60:.1f} min)")
     return results
 

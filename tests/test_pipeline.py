@@ -1,8 +1,10 @@
 """The whole study end to end at toy size: `make paper`'s driver, then its report.
 
-One run covers the baseline, both paper-style RLHF runs, the fine-tuning variant, the
-assessment of every policy (and the scripted reference) and the report, with every
-SAC run on one compiled program.
+One study covers the baseline, both paper-style RLHF runs, the fine-tuning variant,
+the assessment of every policy (and the scripted reference) and the report, with every
+SAC run of a call on one compiled program. It is split over two calls sharing a run
+root, as a GPU machine with a per-command time limit needs: the second trains only
+what the first left out, and writes the report of the whole.
 """
 
 from __future__ import annotations
@@ -28,7 +30,11 @@ TOY = [
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
-    results = paper.main(["--preset=cpu", f"--run_root={root}", *TOY])
+    paper.main(["--preset=cpu", f"--run_root={root}", "--render=false",
+                "--policies=baseline,rlhf_large,ours", *TOY])
+    assert not (root / "paper" / "rlhf_small").exists()
+    results = paper.main(["--preset=cpu", f"--run_root={root}", "--policies=rlhf_small",
+                          *TOY])
     return root / "paper", results
 
 
@@ -59,6 +65,14 @@ def test_report_has_the_tables_and_figures(study):
         assert (root / "media" / f"{name}_strip.png").stat().st_size > 1000
     stats = json.loads((root / "results.json").read_text())["stats"]
     assert set(stats["table_one"]) == {"rlhf_small", "rlhf_large", "ours", "scripted"}
+    # The study's wall-clock is the sum of the calls that trained, and the report
+    # names the machine that trained.
+    timing = json.loads((root / "timing.json").read_text())
+    assert [c["policies"] for c in timing["calls"]] == [
+        ["baseline", "rlhf_large", "ours"], ["rlhf_small"]]
+    assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
+    assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
+    assert "trained on cpu (cpu)" in md
 
 
 def test_stages_wrote_their_outputs(study):
@@ -80,6 +94,14 @@ def test_rerun_continues_without_retraining(study):
                           *TOY])
     assert (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime == mtime
     assert set(results) >= {"baseline", "ours"}
+
+
+def test_paper_config_errors_name_the_problem(tmp_path):
+    with pytest.raises(cli.ConfigError, match="--policies"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=baseline,magic"])
+    # Ours fine-tunes a baseline: with none trained and none given it stops at once.
+    with pytest.raises(cli.ConfigError, match="no finished baseline"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours"])
 
 
 def test_rlhf_config_errors_name_the_problem():
