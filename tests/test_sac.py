@@ -282,6 +282,27 @@ def test_resume_before_first_checkpoint_starts_over(tiny_run, tmp_path):
     assert [r["epoch"] for r in rd.read_metrics(run)] == [0, 1, 2, 3, 4]
 
 
+def test_finetune_killed_before_first_checkpoint_starts_over_from_its_source(
+        tiny_run, tmp_path):
+    """The RLHF driver resumes any run dir with a config; a fine-tune with no checkpoint
+    yet must start again from its source policy, not from scratch."""
+    env, cfg, trainer, full_run, full = tiny_run
+    run = tmp_path / "finetune_early"
+
+    def kill(step, record):
+        raise Killed
+
+    with pytest.raises(Killed):
+        sac.train(env, cfg, run, trainer=trainer, verbose=False, init_from=full_run,
+                  progress_fn=kill)
+    resumed = sac.train(env, cfg, run, resume=True, trainer=trainer, verbose=False,
+                        init_from=full_run)
+    expected = trainer.evaluation(full.params, env.reward_params, cfg.eval_episodes,
+                                  seed=cfg.seed * 100_003 + 7919)
+    assert resumed.history[0]["step"] == 0
+    assert resumed.history[0]["eval/return"] == pytest.approx(expected.mean_return, rel=1e-6)
+
+
 def test_nan_stops_with_diagnostic_and_keeps_last_good_checkpoint(tmp_path):
     # Rewards turn NaN after 100 steps of each env's life: epoch 2, training step 37.
     env = PointMassEnv(PointMassConfig(nan_reward_after=100))

@@ -136,7 +136,7 @@ def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
         ccfg = dataclasses.replace(ccfg, frac_sac=0.6, frac_scripted=0.25, frac_random=0.05,
                                    frac_push=0.10, sac_run=str(previous_policy))
     rollout = None
-    if programs is not None and previous_policy is None:  # SAC sources: compiled per run
+    if programs is not None and ccfg.frac_sac == 0:  # SAC sources: compiled per run
         key = ("collect", cfg.env)
         if key not in programs:
             programs[key] = make_rollout(CupPlacementEnv(cfg.env))
@@ -242,7 +242,7 @@ def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
     trainer = trainer or sac.make_trainer(env, cfg.sac)
     resume = (out / rd.CONFIG_FILE).exists() and (out / rd.CHECKPOINT_DIR).is_dir()
     result = sac.train(env, cfg.sac, out, resume=resume, trainer=trainer,
-                       init_from=None if resume else init_from,
+                       init_from=init_from,
                        extra_config={"reward_model": str(reward_model),
                                      "hand_weight": cfg.hand_weight,
                                      "learned_weight": cfg.learned_weight,

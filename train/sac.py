@@ -863,6 +863,8 @@ def train(
             if primary:
                 rd.truncate_metrics(run_path, -1)
             resume = False
+            if init_from is not None:  # a fine-tune starts over from its source again
+                _check_init_from(Path(init_from), cfg, env)
             if verbose:
                 print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
     if init_from is not None and not resume:
