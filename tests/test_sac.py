@@ -264,6 +264,10 @@ def test_init_from_other_run_and_trainer_checks(tiny_run, tmp_path):
     # A trainer compiled for another setup is refused rather than silently used.
     with pytest.raises(ValueError, match="batch_size"):
         sac.train(env, dataclasses.replace(cfg, batch_size=16), trainer=trainer, verbose=False)
+    # A rescheduled run is validated as a fresh trainer's config would be.
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        sac.train(env, dataclasses.replace(cfg, checkpoint_every=0), trainer=trainer,
+                  verbose=False)
     with pytest.raises(ValueError, match="env config differs"):
         sac.train(PointMassEnv(PointMassConfig(speed=0.5)), cfg, trainer=trainer, verbose=False)
 

@@ -414,7 +414,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     if not isinstance(obs_size, int):
         raise NotImplementedError("SAC here needs a flat observation vector")
     E, T = config.num_envs, config.episode_length
-    steps_per_epoch = -(-config.num_timesteps // (config.num_evals * E))
+    steps_per_epoch = _steps_per_epoch(config)
 
     networks = make_networks(obs_size, act_size, config)
     policy_fn = make_policy_fn(networks)
@@ -661,6 +661,11 @@ _SCHEDULE_FIELDS = ("num_timesteps", "num_evals", "seed", "checkpoint_every",
                     "keep_checkpoints", "checkpoint_replay")
 
 
+def _steps_per_epoch(config: SACConfig) -> int:
+    """Env steps per epoch: the run's steps over its evaluations, rounded up."""
+    return -(-config.num_timesteps // (config.num_evals * config.num_envs))
+
+
 def _reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
     """The same compiled trainer for a run of another length, where that is sound.
 
@@ -674,8 +679,8 @@ def _reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
         return trainer
     same_programs = dataclasses.replace(
         resolved, **{f: getattr(trainer.config, f) for f in _SCHEDULE_FIELDS})
-    steps = -(-resolved.num_timesteps // (resolved.num_evals * resolved.num_envs))
-    if same_programs == trainer.config and steps == trainer.steps_per_epoch:
+    if same_programs == trainer.config and _steps_per_epoch(resolved) == trainer.steps_per_epoch:
+        resolved.validate(trainer.mesh.devices.size)  # as make_trainer would
         return dataclasses.replace(trainer, config=resolved)
     return trainer  # _check_trainer_fits names what differs
 
@@ -724,9 +729,11 @@ def _check_init_from(source: Path, cfg: SACConfig, env: Any) -> None:
 def _init_from_run(state: RunState, source: Path) -> RunState:
     """``state`` with the learner parameters of another run's latest checkpoint."""
     ckpts = rd.Checkpoints(source, read_only=True)
-    restored = ckpts.restore(None, {"train": {"training": _nonempty(state.training),
-                                              "key": state.key}})["train"]
-    ckpts.close()
+    try:
+        restored = ckpts.restore(None, {"train": {"training": _nonempty(state.training),
+                                                  "key": state.key}})["train"]
+    finally:
+        ckpts.close()
     old = _fill_nonempty(state.training, restored["training"])
     training = state.training.replace(
         policy_params=old.policy_params, q_params=old.q_params,
