@@ -76,7 +76,8 @@ from train.cli import ConfigError, parse_config, to_dict
 from train.labels import PreferenceLabel, latest_per_pair
 
 Array = jax.Array
-FORMAT_VERSION = 1
+# 2: ensemble members, next-observation input and its normaliser (dobs_*).
+FORMAT_VERSION = 2
 MODEL_JSON = "reward_model.json"
 PARAMS_DIR = "params"
 METRICS_JSON = "metrics.json"
