@@ -6,8 +6,9 @@
 #   state_<run>.tgz   each finished run's latest checkpoint, so a later call on a fresh
 #                     machine can go on (ours fine-tunes the baseline's).
 # A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
-# carry it, and call again with PAPER_ARGS="--policies=<what is left>"; the run root is
-# rebuilt from them first. Then, on a CPU machine, for strips, videos and the report:
+# carry it, and call again: the run root is rebuilt from them and what is left is
+# trained (leave --policies out of PAPER_ARGS; the script works it out). Then, on a CPU
+# machine, for strips, videos and the report:
 #   mkdir -p R && for f in .paper_state/*.tgz; do tar xzf $f -C R; done
 #   python -m eval.paper --preset=gpu --run_root=R --render_only=true
 set -u

@@ -138,7 +138,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
 
 
 def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> Path:
-    from train import baseline, rlhf
+    from train import baseline
 
     out = root / "baseline"
     if (out / "eval.json").exists():
@@ -148,9 +148,9 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
         return Path(cfg.baseline_run)
     bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env,
                                    eval_episodes=cfg.eval_episodes)
-    env = rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env)) if trainer else None
-    baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists(), env=env,
-                 trainer=trainer)
+    # The shared trainer's env is the hand-coded reward as a (1, 0) learned blend.
+    baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists(),
+                 env=trainer.env if trainer else None, trainer=trainer)
     return out
 
 
@@ -198,13 +198,11 @@ def record_call(root: Path, preset: str, call: dict[str, Any] | None) -> dict[st
     """Append this call's wall-clock and machine to ``timing.json``; the study's
     wall-clock is the sum over the calls that trained (a report-only call adds none)."""
     path = root / "timing.json"
-    timing = json.loads(path.read_text()) if path.exists() else {}
-    calls = timing.get("calls") or ([{"wall_s": timing["wall_s"], "policies": [],
-                                      "versions": {}}] if "wall_s" in timing else [])
-    if call is not None:
-        calls.append(call)
+    calls = json.loads(path.read_text())["calls"] if path.exists() else []
     timing = {"preset": preset, "wall_s": sum(c["wall_s"] for c in calls), "calls": calls}
     if call is not None:
+        calls.append(call)
+        timing["wall_s"] += call["wall_s"]
         rd.write_json_atomic(path, timing)
     return timing
 
@@ -217,10 +215,10 @@ def final_policy(run: Path) -> Path:
     return run / "sac" if (run / "sac").exists() else run
 
 
-def assess(assessor: Any, policies: dict[str, Path | None], root: Path,
-           results: dict[str, Any]) -> dict[str, Any]:
-    """Assess policies into ``results`` (cached in ``assess/<name>.json``); keep 4
+def assess(assessor: Any, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
+    """Assess policies (cached in ``assess/<name>.json``), in the order given; keep 4
     episodes of each for the frame strips and videos."""
+    results: dict[str, Any] = {}
     for name, run in policies.items():
         cache = root / "assess" / f"{name}.json"
         if cache.exists():
@@ -394,11 +392,13 @@ def versions() -> dict[str, str]:
 
 def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
                  runs: dict[str, Path], wall_s: float, preset: str,
-                 trained_on: Sequence[dict[str, Any]] = ()) -> tuple[Path, Path]:
+                 trained_on: Sequence[dict[str, Any]] = (),
+                 vers: dict[str, str] | None = None) -> tuple[Path, Path]:
     """report.md and report.html side by side, from the same blocks.
 
     ``trained_on``: the calls that trained (``timing.json``), whose machine the report
     names - a report re-rendered on a CPU machine still says where the numbers came from.
+    ``vers``: this machine's `versions()`.
     """
     media = root / "media"
     media.mkdir(parents=True, exist_ok=True)
@@ -437,13 +437,13 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
                 f"{paper_acc:.1%}" if paper_acc else "-",
                 _pct(m.get("val_accuracy")), _pct(ceiling)])
     stats = {"table_one": t1s, "table_two": t2s}
-    vers = versions()
+    vers = vers or versions()
     rd.write_json_atomic(root / "results.json", {"results": results, "stats": stats,
                                                  "config": cli.to_dict(cfg),
                                                  "versions": vers, "wall_s": wall_s,
                                                  "calls": list(trained_on)})
-    trained = [c.get("versions") or {} for c in trained_on]
-    devices = sorted({f"{v['device']} ({v['backend']})" for v in trained if "device" in v})
+    trained = [c["versions"] for c in trained_on]
+    devices = sorted({f"{v['device']} ({v['backend']})" for v in trained})
     where = ", ".join(devices) or f"{vers['device']} ({vers['backend']})"
     n_calls = f" over {len(trained_on)} calls" if len(trained_on) > 1 else ""
     blocks: list[tuple[str, Any]] = [
@@ -535,7 +535,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
                                               n_trials=cfg.trials, n_rated=cfg.rated_episodes))
-    results: dict[str, Any] = {}
     # Each policy is assessed as soon as it exists, so a run cut short still reports
     # what it finished (re-running, or --render_only, completes the report).
     if not cfg.render_only:
@@ -544,37 +543,37 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         shared = trainer = shared_trainer(cfg)
         if "baseline" in wanted:
             runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
-            assess(assessor, {"baseline": baseline}, root, results)
+            assess(assessor, {"baseline": baseline}, root)
         programs: dict[str, Any] = {}
         if "rlhf_large" in wanted:
             _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper",
                                   baseline, trainer, programs)
-            assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root, results)
+            assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root)
         if "ours" in wanted:
-            _, ours_trainer = run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune",
-                                       baseline, trainer if shared is not None else None,
-                                       programs)
-            trainer = ours_trainer if shared is not None else trainer
-            assess(assessor, {"ours": final_policy(runs["ours"])}, root, results)
+            # Without a shared program, ours (another SAC config) compiles its own.
+            run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune", baseline, shared,
+                     programs)
+            assess(assessor, {"ours": final_policy(runs["ours"])}, root)
         if "rlhf_small" in wanted:
             run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline, trainer,
                      programs)
-            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root, results)
+            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root)
+    finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {
-        name: final_policy(run) for name, run in runs.items()
-        if (root / "assess" / f"{name}.json").exists() or (final_policy(run) / "DONE").exists()
-        or (final_policy(run) / "eval.json").exists()}
+        name: final for name, final in finals.items()
+        if (root / "assess" / f"{name}.json").exists() or (final / "DONE").exists()
+        or (final / "eval.json").exists()}
     if cfg.include_scripted:
         policies["scripted"] = None
-    assess(assessor, policies, root, results)
-    results = {name: results[name] for name in [*runs, "scripted"] if name in results}
+    results = assess(assessor, policies, root)
+    vers = versions()
     timing = record_call(root, preset, None if cfg.render_only else {
-        "wall_s": time.perf_counter() - t0, "policies": list(wanted), "versions": versions()})
+        "wall_s": time.perf_counter() - t0, "policies": list(wanted), "versions": vers})
     wall = timing["wall_s"]
     if cfg.render or cfg.render_only:
         render_media(cfg, root, results)
     md_path, html_path = write_report(root, cfg, results, runs, wall, preset,
-                                      trained_on=timing["calls"])
+                                      trained_on=timing["calls"], vers=vers)
     _log(f"report: {md_path} and {html_path} ({wall / 60:.1f} min)")
     return results
 

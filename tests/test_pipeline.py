@@ -10,6 +10,7 @@ what the first left out, and writes the report of the whole.
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -87,13 +88,15 @@ def test_stages_wrote_their_outputs(study):
     assert cfg["extra"]["init_from"].endswith("baseline")
 
 
-def test_rerun_continues_without_retraining(study):
-    root, _ = study
+def test_rerun_continues_without_retraining(study, tmp_path):
+    # On a copy: the other tests read the study as its two calls left it.
+    root = tmp_path / "paper"
+    shutil.copytree(study[0], root)
     mtime = (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime
-    results = paper.main(["--preset=cpu", f"--run_root={root.parent}", "--render=false",
+    results = paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--render=false",
                           *TOY])
     assert (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime == mtime
-    assert set(results) >= {"baseline", "ours"}
+    assert set(results) == {"baseline", "rlhf_small", "rlhf_large", "ours", "scripted"}
 
 
 def test_paper_config_errors_name_the_problem(tmp_path):
