@@ -158,7 +158,8 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
     test_ids = sorted({t for p in test_pairs for t in (p.a, p.b)})
     test = ds.subset(test_ids)
     test_table = pair_table(test_labels, test.ids)
-    oracle = np.asarray([scores.by_id()[t] for t in test.ids])
+    by_id = scores.by_id()
+    oracle = np.asarray([by_id[t] for t in test.ids])
     ceiling_test = _oracle(test_table, oracle)
     traj_ceiling = _traj_oracle(test_table, oracle)
     expected = expected_agreement(scores, test_pairs, pool)["ceiling"]
@@ -169,7 +170,6 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
           f"{ceiling_test:.3f} (pool expectation {expected:.3f}); per-trajectory ceiling "
           f"{traj_ceiling:.3f}")
     results = []
-    by_id = scores.by_id()
     for n in cfg.sizes:
         for seed in range(cfg.seeds):
             # Seed 0 trains on the first n pairs; other seeds on another random n of the

@@ -33,7 +33,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Wrapper
 
 from train import cli, sac
 
@@ -67,31 +66,15 @@ def patch_brax() -> None:
         jax.device_put_replicated = _device_put_replicated  # type: ignore[attr-defined]
 
 
-class KeepMetricKeys(Wrapper):
-    """Carry over metric keys a wrapper added (brax's EvalWrapper adds 'reward').
-
-    brax's EpisodeWrapper scans the env step, so an env whose step returns a fresh
-    metrics dict breaks brax's own evaluator; this keeps the dict's keys stable.
-    Applied to both implementations so they step the same env.
-    """
-
-    def reset(self, rng: jax.Array) -> Any:
-        return self.env.reset(rng)
-
-    def step(self, state: Any, action: jax.Array) -> Any:
-        nstate = self.env.step(state, action)
-        return nstate.replace(metrics={**state.metrics, **nstate.metrics})
-
-
 def make_env(name: str) -> Any:
     if name == "toy":
         from train.toy_envs import PointMassEnv
 
-        return KeepMetricKeys(PointMassEnv())
+        return PointMassEnv()
     if name == "cup":
         from mjx_stretch.env import CupPlacementEnv
 
-        return KeepMetricKeys(CupPlacementEnv())
+        return CupPlacementEnv()
     raise cli.ConfigError(f"--env must be cup or toy, got {name!r}")
 
 

@@ -6,7 +6,7 @@
     1  floor            <-> cup_floor (the cup's 16-sided prism: rests, slides, tips)
     2  robot pushers    <-> cup_touch (the cup's capsule: fingers, palm, arm, base)
   Nothing else collides: robot links never touch each other or the floor (joint
-  limits keep them apart), which keeps the contact count at 10
+  limits keep them apart), which keeps the contact count at 11
   (up to 4 cup-floor, one each for 7 capsule pairs).
   Every collision pair is one MJX supports natively (plane-mesh, capsule-capsule).
 -->
