@@ -329,7 +329,9 @@ def member_evaluation(cfg: RewardModelConfig, mode: str, norm: NormStats,
         ens = np.asarray(ensemble_trajectory_logit(cfg, norm, jnp.asarray(member_logits),
                                                    horizon))
         correct = _credit(ens[li] - ens[ri], tg > 0.5)
-        tr, va = tb[0] * strict, val_w[0] * strict
+        # One shared split: the ensemble is scored on every row some member trains on
+        # (with --bootstrap each member samples its own), as the final metrics are.
+        tr, va = tb.any(0) * strict, val_w[0] * strict
         out["train_accuracy"] = float((tr * correct).sum() / max(tr.sum(), 1))
         out["val_accuracy"] = float((va * correct).sum() / max(va.sum(), 1))
     return out
