@@ -143,19 +143,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, float]]:
           f"num_envs={cfg.num_envs} batch={cfg.batch_size} "
           f"updates/step={cfg.grad_updates_per_step} hidden={cfg.hidden_sizes} "
           f"replay={cfg.max_replay_size:,} steps={cfg.num_timesteps:,}", flush=True)
-    results: dict[str, dict[str, float]] = {}
-    if bench.which in ("both", "ours"):
-        results["this repo (jit + sharding)"] = run_ours(env, cfg)
-    if bench.which in ("both", "brax"):
-        results["brax sac.train (patched)"] = run_brax(env, cfg)
-    base = results.get("brax sac.train (patched)", {}).get("sps")
+    # Rows print as each run finishes, so a run cut short by a time limit keeps them.
     print(f"| {'implementation':<28} | {'env steps/s':>12} | {'x brax':>7} | "
           f"{'wall s (incl. compile)':>22} | {'env steps':>11} |")
-    print(f"|{'-' * 30}|{'-' * 14}|{'-' * 9}|{'-' * 24}|{'-' * 13}|")
-    for name, r in results.items():
+    print(f"|{'-' * 30}|{'-' * 14}|{'-' * 9}|{'-' * 24}|{'-' * 13}|", flush=True)
+    results: dict[str, dict[str, float]] = {}
+    runs = {"brax sac.train (patched)": run_brax, "this repo (jit + sharding)": run_ours}
+    for name, run in runs.items():
+        if bench.which not in ("both", "brax" if run is run_brax else "ours"):
+            continue
+        r = results[name] = run(env, cfg)
+        base = results.get("brax sac.train (patched)", {}).get("sps")
         ratio = f"{r['sps'] / base:7.2f}" if base else f"{'-':>7}"
         print(f"| {name:<28} | {r['sps']:>12,.0f} | {ratio} | {r['wall_s']:>22.1f} | "
-              f"{int(r['steps']):>11,} |")
+              f"{int(r['steps']):>11,} |", flush=True)
     return results
 
 
