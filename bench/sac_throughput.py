@@ -111,6 +111,9 @@ def run_brax(env: Any, cfg: sac.SACConfig) -> dict[str, float]:
     def progress(step: int, metrics: dict) -> None:
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
+        # One line per eval, to stderr: where the time goes if a time limit cuts the run.
+        print(f"# brax: step {step:,} at {time.perf_counter() - t0:.1f} s", file=sys.stderr,
+              flush=True)
 
     network_factory = functools.partial(
         sac_networks.make_sac_networks, hidden_layer_sizes=tuple(cfg.hidden_sizes),
