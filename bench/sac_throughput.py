@@ -55,8 +55,8 @@ PRESETS = {name: (lambda f=f: BenchConfig(sac=f())) for name, f in sac.PRESETS.i
 
 def _device_put_replicated(x: Any, devices: Sequence[Any]) -> Any:
     """JAX pmap-migration drop-in for the removed ``jax.device_put_replicated``."""
-    mesh = jax.sharding.Mesh(np.array(devices), ("x",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("x"))
+    mesh = jax.sharding.Mesh(np.array(devices), ("i",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("i"))
     return jax.tree.map(lambda y: jax.device_put(jnp.stack([y] * len(devices)), sharding), x)
 
 
