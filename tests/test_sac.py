@@ -385,6 +385,25 @@ def test_load_policy_errors_name_the_path(tiny_run, tmp_path):
         sac.load_policy(corrupt)
 
 
+def test_resume_from_corrupt_checkpoint_names_it_keeps_files_and_closes_orbax(
+        tiny_run, tmp_path, monkeypatch):
+    env, cfg, trainer, run, _ = tiny_run
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(run, corrupt)
+    for f in (corrupt / "checkpoints" / "1024").rglob("*"):
+        if f.is_file() and f.suffix != ".json":
+            f.write_bytes(b"\x00garbage")
+    before = (corrupt / "metrics.jsonl").read_bytes()
+    closed = []
+    real_close = rd.Checkpoints.close
+    monkeypatch.setattr(rd.Checkpoints, "close", lambda self: (closed.append(1),
+                                                                real_close(self)))
+    with pytest.raises(rd.CheckpointError, match=str(corrupt / "checkpoints")):
+        sac.train(env, cfg, corrupt, resume=True, trainer=trainer, verbose=False)
+    assert closed, "the failed restore left orbax's checkpoint manager open"
+    assert (corrupt / "metrics.jsonl").read_bytes() == before
+
+
 # ----------------------------------------------------------------------------------
 # small helpers
 # ----------------------------------------------------------------------------------

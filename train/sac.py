@@ -857,51 +857,53 @@ def train(
     elif resume:
         raise ValueError("resume=True needs a run_dir")
 
-    compile_s = trainer.precompile(reward_params)
-    init_fn, _ = trainer.compiled("init", jax.random.PRNGKey(cfg.seed), reward_params)
-    state = init_fn(jax.random.PRNGKey(cfg.seed), reward_params)
-    history: list[dict[str, Any]] = []
-    wall_offset = 0.0
-    last_ckpt: int | None = None
-    if resume:
-        assert ckpts is not None and run_path is not None
-        last_ckpt = ckpts.latest_step()
-        if last_ckpt is None:  # killed before its first checkpoint: start over
-            if primary:
-                rd.truncate_metrics(run_path, -1)
-            resume = False
-            if init_from is not None:  # a fine-tune starts over from its source again
-                _check_init_from(Path(init_from), cfg, env)
-            if verbose:
-                print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
-    if init_from is not None and not resume:
-        state = _init_from_run(state, Path(init_from))
-    if resume:
-        assert ckpts is not None and run_path is not None
-        state = _restore_state(ckpts, state, cfg.checkpoint_replay)
-        steps = int(state.training.env_steps)
-        history = rd.truncate_metrics(run_path, steps) if primary else [
-            r for r in rd.read_metrics(run_path) if r.get("step", 0) <= steps]
-        wall_offset = max((r.get("walltime", 0.0) for r in history), default=0.0)
-        if verbose:
-            print(f"[sac] resumed {run_path} at step {int(state.training.env_steps):,} "
-                  f"(epoch {int(state.training.epoch)})", flush=True)
-
-    epoch_fn, _ = trainer.compiled("epoch", state, reward_params)
-    start_epoch = int(state.training.epoch)
-    if start_epoch == 0 and not resume:
-        rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0)}
-        rec["walltime"] = time.perf_counter() - t_start
-        rec["time/compile_s"] = compile_s
-        history.append(rec)
-        if log_path is not None:
-            rd.append_metrics(log_path, rec)
-
-    total = trainer.total_steps
-    loop_start = time.perf_counter()
-    epochs_done = 0
-    record: dict[str, Any] = history[-1] if history else {}
+    # From here on orbax holds threads: every exit (NaN, a kill via progress_fn, a failed
+    # restore or compile) closes them.
     try:
+        compile_s = trainer.precompile(reward_params)
+        init_fn, _ = trainer.compiled("init", jax.random.PRNGKey(cfg.seed), reward_params)
+        state = init_fn(jax.random.PRNGKey(cfg.seed), reward_params)
+        history: list[dict[str, Any]] = []
+        wall_offset = 0.0
+        last_ckpt: int | None = None
+        if resume:
+            assert ckpts is not None and run_path is not None
+            last_ckpt = ckpts.latest_step()
+            if last_ckpt is None:  # killed before its first checkpoint: start over
+                if primary:
+                    rd.truncate_metrics(run_path, -1)
+                resume = False
+                if init_from is not None:  # a fine-tune starts over from its source again
+                    _check_init_from(Path(init_from), cfg, env)
+                if verbose:
+                    print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
+        if init_from is not None and not resume:
+            state = _init_from_run(state, Path(init_from))
+        if resume:
+            assert ckpts is not None and run_path is not None
+            state = _restore_state(ckpts, state, cfg.checkpoint_replay)
+            steps = int(state.training.env_steps)
+            history = rd.truncate_metrics(run_path, steps) if primary else [
+                r for r in rd.read_metrics(run_path) if r.get("step", 0) <= steps]
+            wall_offset = max((r.get("walltime", 0.0) for r in history), default=0.0)
+            if verbose:
+                print(f"[sac] resumed {run_path} at step {int(state.training.env_steps):,} "
+                      f"(epoch {int(state.training.epoch)})", flush=True)
+
+        epoch_fn, _ = trainer.compiled("epoch", state, reward_params)
+        start_epoch = int(state.training.epoch)
+        if start_epoch == 0 and not resume:
+            rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0)}
+            rec["walltime"] = time.perf_counter() - t_start
+            rec["time/compile_s"] = compile_s
+            history.append(rec)
+            if log_path is not None:
+                rd.append_metrics(log_path, rec)
+
+        total = trainer.total_steps
+        loop_start = time.perf_counter()
+        epochs_done = 0
+        record: dict[str, Any] = history[-1] if history else {}
         for epoch in range(start_epoch, trainer.num_epochs):
             start_step = int(state.training.env_steps)
             t0 = time.perf_counter()
@@ -940,7 +942,7 @@ def train(
                       flush=True)
             if progress_fn is not None:
                 progress_fn(step, record)
-    finally:  # also on NaN, kills via progress_fn, and errors: release orbax's threads
+    finally:
         if ckpts is not None:
             ckpts.close()
     return TrainResult(
