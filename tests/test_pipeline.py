@@ -116,3 +116,9 @@ def test_rlhf_config_errors_name_the_problem():
         rlhf.RLHFConfig(variant="magic")
     with pytest.raises(cli.ConfigError, match="unknown option --n_pear"):
         cli.parse_config(["--n_pear=3"], rlhf.PRESETS)
+    # Stage names from the command line, as the module docstring shows them.
+    cfg, _ = cli.parse_config(["--stages=sac,eval", "--variant=finetune",
+                               "--baseline_run=runs/b"], rlhf.PRESETS)
+    assert cfg.stages == ("sac", "eval")
+    with pytest.raises(cli.ConfigError, match="unknown stage"):
+        cli.parse_config(["--stages=sac,train"], rlhf.PRESETS)

@@ -46,11 +46,15 @@ def _parse_value(text: str, annotation: Any, name: str) -> Any:
                 f"--{name}: expected {annotation.__name__}, got {text!r}"
             ) from None
     if origin in (tuple, list) or annotation in (tuple, list):
+        kind = tuple if (origin or annotation) is tuple else list
+        if args and args[0] is str and not text.startswith("["):
+            # Names (``--stages=sac,eval``): split on commas; JSON would need quotes.
+            return kind(part.strip() for part in text.split(",") if part.strip())
         try:
             value = json.loads(text if text.startswith("[") else f"[{text}]")
         except json.JSONDecodeError:
             raise ConfigError(f"--{name}: expected a list like 256,256, got {text!r}") from None
-        return tuple(value) if (origin or annotation) is tuple else list(value)
+        return kind(value)
     try:
         return json.loads(text)
     except json.JSONDecodeError:
