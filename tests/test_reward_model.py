@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -225,6 +226,36 @@ def test_save_load_round_trip(tmp_path, trained) -> None:
     np.testing.assert_array_equal(np.asarray(before[1]["learned"]),
                                   np.asarray(after[1]["learned"]))
     assert jax.tree.structure(params) == jax.tree.structure(trained.params)
+
+
+def test_model_saved_on_another_device_layout_loads(tmp_path, trained) -> None:
+    """A model trained on a GPU loads on a CPU (it did not: orbax's untargeted restore
+    recreates the saving machine's shardings and refuses another topology). Stand-in: a
+    process with two CPU devices re-saves the weights on its second device."""
+    import subprocess
+    import sys
+    import textwrap
+
+    out = save_reward_model(tmp_path / "rm", trained, plot=False)
+    script = textwrap.dedent(f"""
+        import os, shutil
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        import jax, orbax.checkpoint as ocp
+        p = {str(out / "params")!r}
+        c = ocp.StandardCheckpointer()
+        raw = jax.device_put(c.restore(p), jax.devices()[1])
+        shutil.rmtree(p)
+        c.save(p, raw)
+        c.wait_until_finished()
+        c.close()
+    """)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    _, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS, action_size=ACT)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(trained.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_checkpoint_errors(tmp_path, trained) -> None:

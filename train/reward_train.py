@@ -865,16 +865,25 @@ def load_reward_model(path: str | os.PathLike[str], hand: RewardFnLike | None = 
     ppath = path / PARAMS_DIR
     if not ppath.is_dir():
         raise RewardModelError(f"{ppath}: missing; the checkpoint is incomplete")
+    want = reward.init_params()
+    expect = {"mlp": want.mlp, "norm": want.norm.to_dict()}
+    ckpt = ocp.StandardCheckpointer()
     try:
-        ckpt = ocp.StandardCheckpointer()
-        raw = ckpt.restore(ppath)
-        ckpt.close()
-    except Exception as e:  # orbax raises many types for damaged files
+        # Restore into this machine's arrays: without a target orbax recreates the saving
+        # machine's shardings, and a model trained on a GPU would not load on a CPU.
+        raw = ckpt.restore(ppath, jax.tree.map(ocp.utils.to_shape_dtype_struct, expect))
+    except Exception as e:  # orbax raises many types for damaged or mismatched files
+        try:  # name an architecture mismatch if the file reads as it was saved
+            _check_tree(ckpt.restore(ppath), expect, str(ppath))
+        except RewardModelError:
+            raise
+        except Exception:
+            pass
         raise RewardModelError(f"{ppath}: cannot restore the weights "
                                f"({type(e).__name__}: {str(e)[:300]}); corrupt checkpoint")\
             from None
-    want = reward.init_params()
-    expect = {"mlp": want.mlp, "norm": want.norm.to_dict()}
+    finally:
+        ckpt.close()
     _check_tree(raw, expect, str(ppath))
     # Through numpy: orbax returns arrays *committed* to a device, and committed-ness is
     # part of jit's cache key, so those would compile the env step a second time.
