@@ -869,27 +869,41 @@ def load_reward_model(path: str | os.PathLike[str], hand: RewardFnLike | None = 
     expect = {"mlp": want.mlp, "norm": want.norm.to_dict()}
     ckpt = ocp.StandardCheckpointer()
     try:
+        saved = _saved_shapes(ckpt, ppath)
+        if saved is not None:  # name an architecture mismatch before reading arrays
+            _check_tree(saved, expect, str(ppath))
         # Restore into this machine's arrays: without a target orbax recreates the saving
         # machine's shardings, and a model trained on a GPU would not load on a CPU.
         raw = ckpt.restore(ppath, jax.tree.map(ocp.utils.to_shape_dtype_struct, expect))
+    except RewardModelError:
+        raise
     except Exception as e:  # orbax raises many types for damaged or mismatched files
-        try:  # name an architecture mismatch if the file reads as it was saved
-            _check_tree(ckpt.restore(ppath), expect, str(ppath))
-        except RewardModelError:
-            raise
-        except Exception:
-            pass
         raise RewardModelError(f"{ppath}: cannot restore the weights "
                                f"({type(e).__name__}: {str(e)[:300]}); corrupt checkpoint")\
             from None
     finally:
         ckpt.close()
-    _check_tree(raw, expect, str(ppath))
     # Through numpy: orbax returns arrays *committed* to a device, and committed-ness is
     # part of jit's cache key, so those would compile the env step a second time.
     got = jax.tree.map(lambda x: jnp.asarray(np.asarray(x), jnp.float32), raw)
     params = reward.make_params(got["mlp"], NormStats(**got["norm"]))
     return reward, params
+
+
+def _saved_shapes(ckpt: Any, path: Path) -> Any:
+    """The saved tree with `jax.ShapeDtypeStruct` leaves, from orbax's metadata (no
+    arrays read); None where this orbax cannot say."""
+    try:
+        meta = ckpt.metadata(path)
+    except Exception:
+        return None
+    meta = getattr(meta, "item_metadata", meta)  # StepMetadata in newer orbax
+    meta = getattr(meta, "tree", meta)
+    try:
+        return jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype), meta,
+                            is_leaf=lambda m: hasattr(m, "shape"))
+    except (AttributeError, TypeError):
+        return None
 
 
 def _check_tree(raw: Any, expect: Any, where: str) -> None:
@@ -904,9 +918,10 @@ def _check_tree(raw: Any, expect: Any, where: str) -> None:
         raise RewardModelError(f"{where}: weights do not match reward_model.json's architecture "
                                f"(missing {lack[:5]}, unexpected {extra[:5]})")
     for k, v in flat_exp.items():
-        if tuple(np.shape(flat_raw[k])) != tuple(np.shape(v)):
+        got = tuple(getattr(flat_raw[k], "shape", np.shape(flat_raw[k])))
+        if got != tuple(np.shape(v)):
             raise RewardModelError(
-                f"{where}: {k} has shape {tuple(np.shape(flat_raw[k]))}, the architecture in "
+                f"{where}: {k} has shape {got}, the architecture in "
                 f"reward_model.json needs {tuple(np.shape(v))}")
 
 
