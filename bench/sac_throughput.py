@@ -151,12 +151,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, float]]:
           f"{'wall s (incl. compile)':>22} | {'env steps':>11} |")
     print(f"|{'-' * 30}|{'-' * 14}|{'-' * 9}|{'-' * 24}|{'-' * 13}|", flush=True)
     results: dict[str, dict[str, float]] = {}
-    runs = {"brax sac.train (patched)": run_brax, "this repo (jit + sharding)": run_ours}
-    for name, run in runs.items():
-        if bench.which not in ("both", "brax" if run is run_brax else "ours"):
+    runs = {"brax": ("brax sac.train (patched)", run_brax),
+            "ours": ("this repo (jit + sharding)", run_ours)}
+    for which, (name, run) in runs.items():
+        if bench.which not in ("both", which):
             continue
         r = results[name] = run(env, cfg)
-        base = results.get("brax sac.train (patched)", {}).get("sps")
+        base = results.get(runs["brax"][0], {}).get("sps")
         ratio = f"{r['sps'] / base:7.2f}" if base else f"{'-':>7}"
         print(f"| {name:<28} | {r['sps']:>12,.0f} | {ratio} | {r['wall_s']:>22.1f} | "
               f"{int(r['steps']):>11,} |", flush=True)

@@ -14,6 +14,7 @@ starts; an explicit setting in the environment always wins.
 
 import ctypes.util
 import os
+from collections.abc import MutableMapping
 from importlib import metadata
 
 GL_DISABLED = ("disable", "disabled", "off", "false", "0")
@@ -23,7 +24,8 @@ if "MUJOCO_GL" not in os.environ:
     os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "disable"
 
 
-def cpu_lapack_workaround(environ: dict = os.environ, jaxlib_version: str | None = None) -> bool:
+def cpu_lapack_workaround(environ: MutableMapping[str, str] = os.environ,
+                          jaxlib_version: str | None = None) -> bool:
     """Turn off XLA:CPU's concurrency-optimised scheduler under jaxlib < 0.11.
 
     Why: jaxlib 0.10's CPU LAPACK kernels (the batched Cholesky that MJX's constraint

@@ -907,7 +907,8 @@ def _saved_shapes(ckpt: Any, path: Path) -> Any:
 
 
 def _check_tree(raw: Any, expect: Any, where: str) -> None:
-    """Same structure and leaf shapes, or an error naming the first difference."""
+    """Same structure and leaf shapes (leaves with ``.shape``), or an error naming the
+    first difference."""
     flat_raw = {jax.tree_util.keystr(k): v for k, v in
                 jax.tree_util.tree_flatten_with_path(raw)[0]}
     flat_exp = {jax.tree_util.keystr(k): v for k, v in
@@ -918,7 +919,7 @@ def _check_tree(raw: Any, expect: Any, where: str) -> None:
         raise RewardModelError(f"{where}: weights do not match reward_model.json's architecture "
                                f"(missing {lack[:5]}, unexpected {extra[:5]})")
     for k, v in flat_exp.items():
-        got = tuple(getattr(flat_raw[k], "shape", np.shape(flat_raw[k])))
+        got = tuple(flat_raw[k].shape)
         if got != tuple(np.shape(v)):
             raise RewardModelError(
                 f"{where}: {k} has shape {got}, the architecture in "
