@@ -245,6 +245,30 @@ def test_resume_without_saved_replay_refills(tmp_path):
     assert resumed.metrics["warm_steps"] == first_epoch["warm_steps"] == 64 - 16 + 1
 
 
+def test_no_sgd_until_the_buffer_is_warm():
+    """Cold steps leave the learner exactly as it was; warm steps each run the updates."""
+    env = PointMassEnv()
+    # 4 envs x 64 steps an epoch: 256 transitions, so epoch 1 is all cold and epoch 2
+    # turns warm at the step that stores the 80th row (320 transitions).
+    cfg = tiny_config(min_replay_size=320, grad_updates_per_step=2)
+    trainer = sac.make_trainer(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(cfg.seed), ev.reward_params_of(env))
+    initial = jax.device_get(state.training)
+    state, m1 = trainer.epoch(state, ev.reward_params_of(env))
+    after_cold = jax.device_get(state.training)
+    assert int(m1["warm_steps"]) == 0 and int(after_cold.grad_steps) == 0
+    assert np.isnan(m1["critic_loss"])  # no loss to report, not a zero
+    for name in ("policy_params", "q_params", "target_q_params", "log_alpha",
+                 "policy_opt_state", "q_opt_state", "alpha_opt_state"):
+        leaves_close(getattr(after_cold, name), getattr(initial, name), rtol=0, atol=0)
+    state, m2 = trainer.epoch(state, ev.reward_params_of(env))
+    assert int(m2["warm_steps"]) == 128 - 80 + 1  # steps 80..128 of the run
+    assert int(state.training.grad_steps) == 2 * int(m2["warm_steps"])
+    assert np.isfinite(m2["critic_loss"])
+    assert not np.allclose(np.asarray(jax.tree.leaves(state.training.policy_params)[0]),
+                           np.asarray(jax.tree.leaves(initial.policy_params)[0]))
+
+
 def test_init_from_other_run_and_trainer_checks(tiny_run, tmp_path):
     """Fine-tuning starts from another run's learner (fresh counters and replay)."""
     env, cfg, trainer, full_run, full = tiny_run

@@ -511,13 +511,23 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         buf = replay.insert(state.replay, tr)
         ts = ts.replace(normalizer=normalizer, env_steps=ts.env_steps + E)
 
-        # SGD always runs and is masked until the buffer is warm: a where is cheaper
-        # on GPU than a lax.cond (no predicate copy to the host each step).
-        batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, minibatch_sh),
-                             replay.sample(buf, k_sample))
-        (new_ts, _), losses = jax.lax.scan(sgd_step, (ts, k_sgd), batch)
+        # No SGD until the buffer is warm. A lax.cond, not a where over the whole
+        # learner state: the where kept the old state alive across the SGD scan, about
+        # 160 extra copies and selects every step (3% of the GPU preset's throughput
+        # on an H100), and computed the cold steps' updates only to drop them.
         warm = buf.size * E >= config.min_replay_size
-        ts = jax.tree.map(lambda n, o: jnp.where(warm, n, o), new_ts, ts)
+
+        def run_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
+            batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, minibatch_sh),
+                                 replay.sample(buf, k_sample))
+            (ts, _), losses = jax.lax.scan(sgd_step, (ts, k_sgd), batch)
+            return ts, losses
+
+        def skip_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
+            shapes = jax.eval_shape(run_sgd, ts)[1]
+            return ts, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        ts, losses = jax.lax.cond(warm, run_sgd, skip_sgd, ts)
 
         done = env_state.done.astype(jnp.float32)
         step_m: dict[str, Any] = {
