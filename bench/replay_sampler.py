@@ -55,8 +55,8 @@ def main() -> None:
         return replay.sample(state.replace(data=data, size=size), key)
 
     key = jax.random.PRNGKey(1)
-    same = jnp.array_equal(ours(data, state.size, key), flat(data, state.size, key))
-    assert bool(same), "the flat gather no longer draws what EnvMajorReplay.sample draws"
+    if not bool(jnp.array_equal(ours(data, state.size, key), flat(data, state.size, key))):
+        raise RuntimeError("the flat gather no longer draws what EnvMajorReplay.sample draws")
 
     def scan_of(fn):
         @jax.jit

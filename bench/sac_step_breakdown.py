@@ -12,7 +12,7 @@ after a warm-up call (compilation excluded):
 - ``ours, U updates``: the same at the preset's ``grad_updates_per_step``.
 
 From these: one gradient update costs ``(t(U) - t(1)) / (U - 1)``, and the rest of
-our step (replay, normalizer, metrics, masking) ``t(1) - t(acting) - one update``.
+our step (replay, normalizer, metrics) ``t(1) - t(acting) - one update``.
 
     python -m bench.sac_step_breakdown                  # cup env, GPU preset sizes
     python -m bench.sac_step_breakdown --preset=cpu     # this CPU: a few minutes
