@@ -49,16 +49,17 @@ OBS_FIELDS: tuple[tuple[str, int], ...] = (
     ("cup_to_goal", 3),  # goal - cup base, world
     ("aperture", 1),  # m, distance between the finger surfaces
     ("phase", 1),  # t / episode duration, 0..1
+    ("command", 6),  # commanded speed of each action channel, fraction of its maximum
 )
 OBS_SIZE = sum(n for _, n in OBS_FIELDS)
 
 ACTION_NAMES = ("right_wheel", "left_wheel", "lift", "arm", "wrist_yaw", "gripper")
 
-# Joint / actuator order in the model.
-_BASE_X, _BASE_Y, _BASE_YAW, _LIFT, _ARM, _WRIST, _FINGER_L, _FINGER_R = range(8)
-# qpos layout: base_x, base_y, base_yaw, lift, arm, wrist_yaw, finger_l, finger_r, cup free (7)
-_CUP_QPOS = slice(8, 15)
-_CUP_QVEL = slice(8, 14)
+# Robot joints in qpos order; each has a position servo of the same name, except the
+# fingers, which one "gripper" servo drives (finger_r mirrors finger_l).
+JOINTS = ("base_x", "base_y", "base_yaw", "lift", "arm", "wrist_yaw", "finger_l", "finger_r")
+ACTUATORS = ("base_x", "base_y", "base_yaw", "lift", "arm", "wrist_yaw", "gripper")
+PADS = (("pad_l_top", "pad_l_low"), ("pad_r_top", "pad_r_low"))
 
 
 def _check_range(name: str, lo_hi: tuple[float, float]) -> None:
@@ -98,14 +99,22 @@ class EnvConfig:
     goal_radius: float = 0.06  # m, marker radius; the cup base centre must lie inside
     success_max_base_height: float = 0.012  # m above the floor
     success_min_upright: float = 0.9  # cos of tilt
-    # The robot's speed limits (Stretch RE1 datasheet) bound each target change.
+    # The robot's motion limits (stretch_body's "max" motion profile for the RE1) bound
+    # how fast each commanded speed may change and how fast each target moves.
     max_wheel_speed: float = 0.3  # m/s at each wheel
     max_lift_speed: float = 0.15  # m/s
     max_arm_speed: float = 0.3  # m/s
     max_wrist_speed: float = 3.0  # rad/s
     max_gripper_speed: float = 0.1  # m/s of half aperture
+    max_wheel_accel: float = 0.4  # m/s^2 at each wheel
+    max_lift_accel: float = 0.3  # m/s^2
+    max_arm_accel: float = 0.3  # m/s^2
+    max_wrist_accel: float = 10.0  # rad/s^2
+    max_gripper_accel: float = 1.0  # m/s^2 of half aperture
     wheel_separation: float = 0.3153  # m
-    max_target_lag: float = 0.05  # m or rad a target may lead its joint (no wind-up)
+    # A target may lead its joint by the servo's tracking lag at full speed plus this
+    # margin (m or rad), so a blocked joint does not wind up its target.
+    target_lag_margin: float = 0.05
     # Instability guard: beyond these the episode ends with `unstable`.
     max_qvel: float = 50.0
     max_abs_qpos: float = 20.0
@@ -117,8 +126,10 @@ class EnvConfig:
                              f"{self.episode_length!r}")
         for name in ("control_dt", "physics_dt", "cup_mass", "goal_radius", "max_qvel",
                      "max_abs_qpos", "max_wheel_speed", "max_lift_speed", "max_arm_speed",
-                     "max_wrist_speed", "max_gripper_speed", "wheel_separation",
-                     "max_target_lag", "success_max_base_height"):
+                     "max_wrist_speed", "max_gripper_speed", "max_wheel_accel",
+                     "max_lift_accel", "max_arm_accel", "max_wrist_accel",
+                     "max_gripper_accel", "wheel_separation", "target_lag_margin",
+                     "success_max_base_height"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EnvConfig.{name} must be a positive number, got {v!r}")
@@ -143,6 +154,18 @@ class EnvConfig:
     def n_substeps(self) -> int:
         return round(self.control_dt / self.physics_dt)
 
+    @property
+    def max_speeds(self) -> tuple[float, ...]:
+        """Per action channel (ACTION_NAMES), in m/s or rad/s."""
+        return (self.max_wheel_speed, self.max_wheel_speed, self.max_lift_speed,
+                self.max_arm_speed, self.max_wrist_speed, self.max_gripper_speed)
+
+    @property
+    def max_accels(self) -> tuple[float, ...]:
+        """Per action channel (ACTION_NAMES), in m/s^2 or rad/s^2."""
+        return (self.max_wheel_accel, self.max_wheel_accel, self.max_lift_accel,
+                self.max_arm_accel, self.max_wrist_accel, self.max_gripper_accel)
+
 
 def load_mj_model(config: EnvConfig = EnvConfig()) -> mujoco.MjModel:
     """The MuJoCo model with the config's physics settings applied."""
@@ -159,8 +182,10 @@ def load_mj_model(config: EnvConfig = EnvConfig()) -> mujoco.MjModel:
 class CupPlacementEnv(Env):
     """Move the cup's base onto the blue goal marker (lift, slide, any way).
 
-    Actions in [-1, 1]^6 (right wheel, left wheel, lift, arm, wrist yaw, gripper)
-    move actuator targets by at most the robot's speed limit times ``control_dt``.
+    Actions in [-1, 1]^6 (right wheel, left wheel, lift, arm, wrist yaw, gripper) ask
+    for a speed, as a fraction of each channel's maximum.  The commanded speed follows
+    the request within the channel's acceleration limit, and each servo target moves
+    at the commanded speed, ramped over the physics substeps.
     """
 
     def __init__(
@@ -179,19 +204,46 @@ class CupPlacementEnv(Env):
         self._reward_params = (self.reward_fn.init_params() if reward_params is None
                                else reward_params)
         m = self.mj_model
+        if m.nuserdata < len(ACTION_NAMES):
+            raise ValueError(f"{ASSET} must declare <size nuserdata="
+                             f"\"{len(ACTION_NAMES)}\"/> for the commanded speeds")
+        # Indices by name (MuJoCo Playground style): nothing below assumes a layout.
+        self._qadr = {j: int(m.jnt_qposadr[m.joint(j).id]) for j in JOINTS}
+        self._vadr = {j: int(m.jnt_dofadr[m.joint(j).id]) for j in JOINTS}
+        self._robot_q = jp.array([self._qadr[j] for j in JOINTS])
+        self._act = {a: m.actuator(a).id for a in ACTUATORS}
+        cup_joint = m.body("cup").jntadr[0]
+        self._cup_qadr = int(m.jnt_qposadr[cup_joint])
+        self._cup_vadr = int(m.jnt_dofadr[cup_joint])
         self._grasp_site = m.site("grasp").id
         self._cup_body = m.body("cup").id
         self._gripper_body = m.body("wrist").id
         self._cup_half_height = float(m.geom("cup_shell").size[1])
         self._cup_radius = float(m.geom("cup_shell").size[0])
-        # Each finger touches the cup through two stacked capsules (two contact
-        # heights stop a held cup from pivoting about a single contact line).
-        self._finger_geoms = tuple(
-            tuple(g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body(f).id
-                  and m.geom_contype[g])
-            for f in ("finger_l", "finger_r"))
-        self._cup_touch = m.geom("cup_touch").id
+        self._touch_adr = tuple(
+            tuple(int(m.sensor_adr[m.sensor(f"touch_{g}").id]) for g in pads) for pads in PADS)
         self._mast_x = float(m.body("lift").pos[0])  # the arm's line in the base frame
+        self._lead_cap = self._target_lead_caps()
+
+    def _target_lead_caps(self) -> jax.Array:
+        """How far each servo target (base x, y, yaw, lift, arm, wrist) may lead its joint.
+
+        A position servo tracking a target that moves at speed v lags it by
+        (kv + damping) * v / kp; the cap is that lag at the joint's top speed plus a
+        margin, so the RE1's top speeds are reachable and a blocked joint's target stops.
+        """
+        cfg, m = self.config, self.mj_model
+        base_omega = 2.0 * cfg.max_wheel_speed / cfg.wheel_separation
+        top = {"base_x": cfg.max_wheel_speed, "base_y": cfg.max_wheel_speed,
+               "base_yaw": base_omega, "lift": cfg.max_lift_speed, "arm": cfg.max_arm_speed,
+               "wrist_yaw": cfg.max_wrist_speed}
+        caps = []
+        for name, v in top.items():
+            a = self._act[name]
+            kp, kv = float(m.actuator_gainprm[a, 0]), -float(m.actuator_biasprm[a, 2])
+            damping = float(m.dof_damping[self._vadr[name]])
+            caps.append((kv + damping) * v / kp + cfg.target_lag_margin)
+        return jp.array(caps, jp.float32)
 
     # -- brax Env API ---------------------------------------------------------------
     @property
@@ -238,15 +290,17 @@ class CupPlacementEnv(Env):
         arm = u(keys[7], cfg.arm_init_range)
         finger = jp.float32(0.04)
 
-        qpos = jp.concatenate([
-            base_xy, base_yaw[None], jp.array([lift, arm, 0.0, finger, finger]),
-            jp.array([cup_xy[0], cup_xy[1], self._cup_half_height]),
-            jp.array([jp.cos(cup_yaw / 2), 0.0, 0.0, jp.sin(cup_yaw / 2)]),
-        ])
-        ctrl = qpos[:8]
         data = mjx.make_data(self.mjx_model)
+        robot = jp.stack([base_xy[0], base_xy[1], base_yaw, lift, arm, jp.float32(0.0),
+                          finger, finger])
+        qpos = data.qpos.at[self._robot_q].set(robot)
+        c = self._cup_qadr
+        qpos = qpos.at[c:c + 7].set(jp.array([
+            cup_xy[0], cup_xy[1], self._cup_half_height,
+            jp.cos(cup_yaw / 2), 0.0, 0.0, jp.sin(cup_yaw / 2)]))
         data = data.replace(
-            qpos=qpos, ctrl=ctrl,
+            qpos=qpos, ctrl=self._joint_targets(qpos),
+            userdata=jp.zeros_like(data.userdata),
             mocap_pos=jp.array([[goal_xy[0], goal_xy[1], 0.0]]),
         )
         data = mjx.forward(self.mjx_model, data)
@@ -254,19 +308,33 @@ class CupPlacementEnv(Env):
         feats = self._physics_features(data)
         metrics = self._metrics(
             feats, jp.zeros(()), {k: jp.zeros(()) for k in self._reward_term_names()},
-            jp.zeros(()))
+            jp.zeros(()), jp.zeros(()))
         return State(pipeline_state=data, obs=obs, reward=jp.zeros(()), done=jp.zeros(()),
                      metrics=metrics, info={})
 
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self.config
+        if action.shape != (self.action_size,):
+            raise ValueError(f"CupPlacementEnv.step takes one action of shape "
+                             f"({self.action_size},), got {action.shape}; vmap the step "
+                             "for a batch")
         prev = state.pipeline_state
-        action = jp.clip(jp.nan_to_num(action, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
-        data = prev.replace(ctrl=self._next_targets(prev, action))
-        data = jax.lax.fori_loop(
-            0, cfg.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        # A non-finite action ends the episode like unstable physics: the state stays.
+        invalid = ~jp.all(jp.isfinite(action))
+        action = jp.clip(jp.where(invalid, 0.0, action), -1.0, 1.0)
+        command = self._next_command(prev, action)
+        start, end = prev.ctrl, self._next_targets(prev, command)
+        n = cfg.n_substeps
 
-        unstable = self._is_unstable(data)
+        def substep(i: jax.Array, d: mjx.Data) -> mjx.Data:
+            # Servo targets move smoothly through the control step, as a motion profile
+            # would: a target that jumps every 0.1 s shakes whatever the gripper holds.
+            ctrl = start + (end - start) * ((i + 1) / n)
+            return mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
+
+        data = jax.lax.fori_loop(0, n, substep, prev.replace(userdata=command))
+
+        unstable = self._is_unstable(data) | invalid
         # Keep the last finite state: no NaN ever reaches an observation or a learner.
         data = jax.tree.map(lambda new, old: jp.where(unstable, old, new), data, prev)
         obs = self._observation(data)
@@ -281,8 +349,8 @@ class CupPlacementEnv(Env):
         terms = {k: jp.where(unstable, 0.0, v) for k, v in terms.items()}
         done = jp.maximum(state.done, unstable.astype(jp.float32))
         # Keep keys a wrapper added (brax's evaluator adds 'reward'), update ours.
-        metrics = {**state.metrics, **self._metrics(feats, unstable.astype(jp.float32),
-                                                    terms, reward)}
+        metrics = {**state.metrics, **self._metrics(
+            feats, unstable.astype(jp.float32), terms, reward, invalid.astype(jp.float32))}
         return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                              metrics=metrics)
 
@@ -304,23 +372,39 @@ class CupPlacementEnv(Env):
         ok = jp.all((cand >= lo) & (cand <= hi), axis=-1)
         return cand[jp.argmax(ok)]
 
-    def _next_targets(self, data: mjx.Data, action: jax.Array) -> jax.Array:
-        """Move each actuator target by a bounded increment (speed limit x dt)."""
+    def _joint_targets(self, qpos: jax.Array) -> jax.Array:
+        """Servo targets that hold the robot where ``qpos`` has it."""
+        q = {j: qpos[a] for j, a in self._qadr.items()}
+        targets = [q[a] for a in ACTUATORS[:-1]] + [q["finger_l"]]
+        return jp.stack(targets).astype(jp.float32)
+
+    def _next_command(self, data: mjx.Data, action: jax.Array) -> jax.Array:
+        """Commanded speeds (m/s, rad/s): the request, reached within the accel limits."""
+        cfg = self.config
+        want = action * jp.array(cfg.max_speeds, jp.float32)
+        step = jp.array(cfg.max_accels, jp.float32) * cfg.control_dt
+        prev = data.userdata[:len(ACTION_NAMES)]
+        return jp.clip(want, prev - step, prev + step)
+
+    def _next_targets(self, data: mjx.Data, command: jax.Array) -> jax.Array:
+        """Move each servo target at its commanded speed for one control step."""
         cfg, dt = self.config, self.config.control_dt
         ctrl, q = data.ctrl, data.qpos
-        v_r, v_l = action[0] * cfg.max_wheel_speed, action[1] * cfg.max_wheel_speed
+        a = self._act
+        v_r, v_l = command[0], command[1]
         v = 0.5 * (v_r + v_l)
         omega = (v_r - v_l) / cfg.wheel_separation
-        yaw_mid = ctrl[_BASE_YAW] + 0.5 * omega * dt
-        base = ctrl[:3] + jp.array([v * jp.cos(yaw_mid) * dt, v * jp.sin(yaw_mid) * dt,
-                                    omega * dt])
-        joints = ctrl[3:6] + action[2:5] * jp.array(
-            [cfg.max_lift_speed, cfg.max_arm_speed, cfg.max_wrist_speed]) * dt
+        yaw_mid = ctrl[a["base_yaw"]] + 0.5 * omega * dt
+        base = jp.stack([ctrl[a["base_x"]] + v * jp.cos(yaw_mid) * dt,
+                         ctrl[a["base_y"]] + v * jp.sin(yaw_mid) * dt,
+                         ctrl[a["base_yaw"]] + omega * dt])
+        joints = jp.stack([ctrl[a[j]] for j in ("lift", "arm", "wrist_yaw")]) + command[2:5] * dt
         new = jp.concatenate([base, joints])
-        lag = cfg.max_target_lag * jp.array([1, 1, 4, 1, 1, 8], jp.float32)
-        new = jp.clip(new, q[:6] - lag, q[:6] + lag)
-        finger = ctrl[_FINGER_L] + action[5] * cfg.max_gripper_speed * dt
-        new = jp.concatenate([new, jp.stack([finger, finger])])
+        now = jp.stack([q[self._qadr[j]] for j in ACTUATORS[:-1]])
+        new = jp.clip(new, now - self._lead_cap, now + self._lead_cap)
+        # The gripper's target may run ahead of the fingers: that is how it squeezes.
+        grip = ctrl[a["gripper"]] + command[5] * dt
+        new = jp.concatenate([new, grip[None]])
         lo, hi = self.mjx_model.actuator_ctrlrange[:, 0], self.mjx_model.actuator_ctrlrange[:, 1]
         return jp.clip(new, lo, hi)
 
@@ -331,16 +415,9 @@ class CupPlacementEnv(Env):
         return ~(finite & bounded)
 
     def _grasped(self, data: mjx.Data) -> jax.Array:
-        """Both fingers touch the cup (contact distance below a 2 mm margin)."""
-        con = data._impl.contact
-        touching = []
-        for geoms in self._finger_geoms:
-            hit = jp.zeros((), bool)
-            for g in geoms:
-                pair = ((con.geom[:, 0] == g) & (con.geom[:, 1] == self._cup_touch)) | (
-                    (con.geom[:, 1] == g) & (con.geom[:, 0] == self._cup_touch))
-                hit = hit | jp.any(pair & (con.dist < 0.002))
-            touching.append(hit)
+        """Both fingers touch the cup (MuJoCo contact sensors on the pads)."""
+        touching = [jp.any(jp.stack([data.sensordata[i] > 0 for i in adrs])) for adrs in
+                    self._touch_adr]
         return (touching[0] & touching[1]).astype(jp.float32)
 
     def _physics_features(self, data: mjx.Data) -> dict[str, jax.Array]:
@@ -370,27 +447,44 @@ class CupPlacementEnv(Env):
         """The paper's test: the cup's base rests upright on the goal marker."""
         return self._physics_features(state.pipeline_state)["success"]
 
+    def joint_positions(self, qpos: jax.Array) -> dict[str, jax.Array]:
+        """The robot's joint positions by name, from a qpos vector (or batch of them)."""
+        return {j: qpos[..., a] for j, a in self._qadr.items()}
+
     def _observation(self, data: mjx.Data) -> jax.Array:
         q, qd = data.qpos, data.qvel
+        j = {k: q[a] for k, a in self._qadr.items()}
+        jv = {k: qd[a] for k, a in self._vadr.items()}
         grip = data.site_xpos[self._grasp_site]
         grip_rot = data.xmat[self._gripper_body]
         cup = data.xpos[self._cup_body]
         up = data.xmat[self._cup_body][:, 2]
         to_cup = cup - grip
         goal = data.mocap_pos[0]
-        finger = 0.5 * (q[_FINGER_L] + q[_FINGER_R])
-        aperture = 2.0 * finger
+        finger = 0.5 * (j["finger_l"] + j["finger_r"])
         duration = self.config.episode_length * self.config.control_dt
-        obs = jp.concatenate([
-            q[:2], jp.array([jp.cos(q[_BASE_YAW]), jp.sin(q[_BASE_YAW])]),
-            q[_LIFT:_LIFT + 1], q[_ARM:_ARM + 1],
-            jp.array([jp.cos(q[_WRIST]), jp.sin(q[_WRIST])]), finger[None],
-            qd[:3], jp.stack([qd[_LIFT], qd[_ARM], qd[_WRIST], 0.5 * (qd[_FINGER_L] +
-                                                                     qd[_FINGER_R])]),
-            grip, cup, up, to_cup, grip_rot.T @ to_cup,
-            goal - cup_base(cup, up, self._cup_half_height),
-            aperture[None], jp.clip(data.time / duration, 0.0, 1.0)[None],
-        ])
+        command = data.userdata[:len(ACTION_NAMES)] / jp.array(self.config.max_speeds)
+        fields = {
+            "base_xy": jp.stack([j["base_x"], j["base_y"]]),
+            "base_yaw_cos_sin": jp.stack([jp.cos(j["base_yaw"]), jp.sin(j["base_yaw"])]),
+            "lift": j["lift"][None],
+            "arm": j["arm"][None],
+            "wrist_yaw_cos_sin": jp.stack([jp.cos(j["wrist_yaw"]), jp.sin(j["wrist_yaw"])]),
+            "finger": finger[None],
+            "base_vel": jp.stack([jv["base_x"], jv["base_y"], jv["base_yaw"]]),
+            "joint_vel": jp.stack([jv["lift"], jv["arm"], jv["wrist_yaw"],
+                                   0.5 * (jv["finger_l"] + jv["finger_r"])]),
+            "gripper_pos": grip,
+            "cup_pos": cup,
+            "cup_up": up,
+            "gripper_to_cup": to_cup,
+            "gripper_to_cup_local": grip_rot.T @ to_cup,
+            "cup_to_goal": goal - cup_base(cup, up, self._cup_half_height),
+            "aperture": (2.0 * finger)[None],
+            "phase": jp.clip(data.time / duration, 0.0, 1.0)[None],
+            "command": command,
+        }
+        obs = jp.concatenate([fields[name] for name, _ in OBS_FIELDS])
         return jp.clip(jp.nan_to_num(obs), -100.0, 100.0)
 
     def _reward_term_names(self) -> tuple[str, ...]:
@@ -400,7 +494,8 @@ class CupPlacementEnv(Env):
         return tuple(terms)
 
     def _metrics(self, feats: dict[str, jax.Array], unstable: jax.Array,
-                 terms: dict[str, jax.Array], reward: jax.Array) -> dict[str, jax.Array]:
+                 terms: dict[str, jax.Array], reward: jax.Array,
+                 invalid_action: jax.Array) -> dict[str, jax.Array]:
         cup_base_pos = cup_base(feats["cup_pos"], feats["cup_up"], self._cup_half_height)
         metrics = {f"reward/{k}": jp.asarray(v, jp.float32) for k, v in terms.items()}
         metrics.update(
@@ -410,6 +505,7 @@ class CupPlacementEnv(Env):
             cup_upright=feats["cup_up"][2],
             cup_goal_dist=jp.linalg.norm(cup_base_pos[:2] - feats["goal_pos"][:2]),
             unstable=unstable,
+            invalid_action=invalid_action,
         )
         return metrics
 

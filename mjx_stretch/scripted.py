@@ -39,9 +39,8 @@ class ScriptedController:
 
     def act(self, state: State, rng: jax.Array | None = None,
             noise_std: float | jax.Array = 0.0) -> jax.Array:
-        env, cfg, ecfg = self.env, self.config, self.env.config
+        env, cfg = self.env, self.config
         f = env.trajectory_features(state)
-        q = f["qpos"]
         grip, cup, up, goal = f["gripper_pos"], f["cup_pos"], f["cup_up"], f["goal_pos"]
         base = cup_base(cup, up, env._cup_half_height)
         holding = f["grasped"] > 0.5
@@ -71,18 +70,38 @@ class ScriptedController:
         z_t = jp.where(holding, hold_z, jp.where(done, cfg.hover_height, reach_z))
         g = jp.where(holding, hold_grip, jp.where(done, 1.0, reach_grip))
 
-        # Grasp-point motion -> base forward (wheels together) and arm extension (-y).
-        # The servo targets already lead the joints; subtract that lead so the base
-        # (20 kg) does not overshoot.
-        ctrl = state.pipeline_state.ctrl
-        e_b = _rot2(q[2]).T @ (e_xy - (ctrl[:2] - q[:2]))
-        e_b = e_b + jp.array([0.0, ctrl[4] - q[4]])
-        dt = ecfg.control_dt
-        drive = jp.clip(cfg.gain * e_b[0] / (ecfg.max_wheel_speed * dt), -1.0, 1.0)
-        arm = jp.clip(cfg.gain * -e_b[1] / (ecfg.max_arm_speed * dt), -1.0, 1.0)
-        lift = jp.clip(cfg.gain * (z_t - grip[2]) / (ecfg.max_lift_speed * dt), -1.0, 1.0)
-        wrist = jp.clip(-cfg.gain * q[5] / (ecfg.max_wrist_speed * dt), -1.0, 1.0)
-        action = jp.array([drive, drive, lift, arm, wrist, g])
-        if rng is not None:
-            action = action + noise_std * jax.random.normal(rng, action.shape)
-        return jp.clip(action, -1.0, 1.0)
+        return grasp_point_action(env, state, e_xy, z_t, g, cfg.gain, rng, noise_std)
+
+
+def grasp_point_action(env: CupPlacementEnv, state: State, e_xy: jax.Array, z_t: jax.Array,
+                       gripper: jax.Array, gain: float, rng: jax.Array | None = None,
+                       noise_std: float | jax.Array = 0.0) -> jax.Array:
+    """The action that moves the grasp point by ``e_xy`` (world) toward height ``z_t``.
+
+    The one control law of every scripted policy: horizontal motion goes to the base
+    (forward, wheels together) and the arm (extension, -y), height to the lift, and the
+    wrist is held straight.  Each joint is commanded ``gain`` of its error per step,
+    capped by the speed from which it can still stop within the error at its
+    acceleration limit; the lead its servo target already has is subtracted, so the
+    20 kg base does not overshoot.
+    """
+    ecfg = env.config
+    f = env.trajectory_features(state)
+    j = env.joint_positions(f["qpos"])
+    ctrl, act = state.pipeline_state.ctrl, env._act
+    lead = jp.stack([ctrl[act["base_x"]] - j["base_x"], ctrl[act["base_y"]] - j["base_y"]])
+    e_b = _rot2(j["base_yaw"]).T @ (e_xy - lead)
+    e_b = e_b + jp.array([0.0, ctrl[act["arm"]] - j["arm"]])
+    # Errors of the channels drive (wheels together), lift, arm and wrist.
+    errors = jp.stack([e_b[0], z_t - f["gripper_pos"][2], -e_b[1], -j["wrist_yaw"]])
+    channel = jp.array([0, 2, 3, 4])
+    speeds = jp.array(ecfg.max_speeds)[channel]
+    accels = jp.array(ecfg.max_accels)[channel]
+    v_p = gain * jp.abs(errors) / ecfg.control_dt
+    v_stop = jp.sqrt(2.0 * accels * jp.abs(errors))
+    drive, lift, arm, wrist = jp.clip(
+        jp.sign(errors) * jp.minimum(v_p, v_stop) / speeds, -1.0, 1.0)
+    action = jp.stack([drive, drive, lift, arm, wrist, jp.asarray(gripper, jp.float32)])
+    if rng is not None:
+        action = action + noise_std * jax.random.normal(rng, action.shape)
+    return jp.clip(action, -1.0, 1.0)

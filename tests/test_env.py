@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jp
-import mujoco
 import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_training
@@ -21,7 +20,7 @@ BATCH = 8
 
 @pytest.fixture(scope="module")
 def env() -> CupPlacementEnv:
-    return CupPlacementEnv(EnvConfig(episode_length=60))
+    return CupPlacementEnv(EnvConfig())
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +92,7 @@ def test_resets_in_bounds_and_differ_per_seed(env, jit_reset, scripted_rollout):
 
 def test_observations_finite_and_bounded(scripted_rollout):
     obs = scripted_rollout["obs"]
-    assert obs.shape[1:] == (61, OBS_SIZE)
+    assert obs.shape[1:] == (101, OBS_SIZE)
     assert np.isfinite(obs).all()
 
 
@@ -153,9 +152,37 @@ def test_nan_physics_ends_episode_cleanly(jit_reset, jit_step):
     assert float(out.metrics["unstable"]) == 1.0
     assert np.isfinite(np.asarray(out.obs)).all()
     assert float(out.reward) == 0.0
-    # A NaN action is treated as zero, not propagated.
-    out = jit_step(state, jp.full(6, jp.nan))
-    assert float(out.done) == 0.0 and np.isfinite(np.asarray(out.obs)).all()
+    # A NaN action is flagged and ends the episode like unstable physics: the state stays.
+    out = jit_step(state, jp.zeros(6).at[3].set(jp.nan))
+    assert float(out.done) == 1.0 and float(out.metrics["invalid_action"]) == 1.0
+    assert float(out.reward) == 0.0
+    np.testing.assert_array_equal(np.asarray(out.pipeline_state.qpos),
+                                  np.asarray(state.pipeline_state.qpos))
+    ok = jit_step(state, jp.zeros(6))
+    assert float(ok.done) == 0.0 and float(ok.metrics["invalid_action"]) == 0.0
+
+
+def test_wrong_action_shape_is_refused_when_traced(env, jit_reset):
+    state = jit_reset(jax.random.PRNGKey(1))
+    for bad in (jp.zeros(5), jp.zeros(7), jp.zeros((2, 6))):
+        with pytest.raises(ValueError, match="one action of shape"):
+            jax.jit(env.step)(state, bad)
+
+
+def test_top_speeds_reached_through_step(env, jit_reset, jit_step):
+    """Full actions reach the RE1's top speeds (stretch_body "max" profile): base
+    0.3 m/s, in-place turn 2 x 0.3 / 0.3153 = 1.9 rad/s, wrist 3 rad/s."""
+    state = jit_reset(jax.random.PRNGKey(3))
+    jv = lambda s, j: float(s.pipeline_state.qvel[env._vadr[j]])  # noqa: E731
+    drive, turn = state, state
+    for _ in range(15):
+        drive = jit_step(drive, jp.array([1.0, 1.0, 0, 0, 1.0, 0]))
+        turn = jit_step(turn, jp.array([1.0, -1.0, 0, 0, 0, 0]))
+    speed = np.hypot(jv(drive, "base_x"), jv(drive, "base_y"))
+    assert speed == pytest.approx(0.3, rel=0.05)
+    assert jv(turn, "base_yaw") == pytest.approx(2 * 0.3 / 0.3153, rel=0.05)
+    # The wrist reaches its limit (4 rad) from 0 within 1.5 s only at about 3 rad/s.
+    assert float(drive.pipeline_state.qpos[env._qadr["wrist_yaw"]]) > 3.0
 
 
 def test_runaway_velocity_flagged(jit_reset, jit_step):
@@ -179,25 +206,26 @@ def test_composes_with_brax_training_wrappers(env):
     np.testing.assert_array_equal(np.asarray(s.info["truncation"]), [1.0, 1.0])
 
 
-def test_mjx_and_cpu_mujoco_agree(env, jit_reset, jit_step):
-    """Replay MJX's actuator targets on CPU MuJoCo; trajectories must match."""
+def test_mjx_and_cpu_mujoco_agree(env, jit_reset):
+    """Replay MJX's servo targets (ramped per substep) on C MuJoCo; trajectories match."""
+    from mjx_stretch import fidelity
+
     ctl = ScriptedController(env)
-    step = jit_step
-    state = jit_reset(jax.random.PRNGKey(42))
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(state.pipeline_state.qpos)
-    d.mocap_pos[:] = np.asarray(state.pipeline_state.mocap_pos)
-    mujoco.mj_forward(m, d)
-    act = jax.jit(ctl.act)
-    for _ in range(20):
-        state = step(state, act(state))
-        d.ctrl[:] = np.asarray(state.pipeline_state.ctrl)
-        for _ in range(env.config.n_substeps):
-            mujoco.mj_step(m, d)
-    q_mjx = np.asarray(state.pipeline_state.qpos)
-    np.testing.assert_allclose(d.qpos[:8], q_mjx[:8], atol=2e-3)  # robot joints
-    np.testing.assert_allclose(d.qpos[8:11], q_mjx[8:11], atol=5e-3)  # cup position
+
+    def episode(key):
+        s0 = env.reset(key)
+        _, acts = jax.lax.scan(lambda s, _: (env.step(s, ctl.act(s)), ctl.act(s)), s0,
+                               None, length=20)
+        return s0, acts
+
+    s0, acts = jax.jit(episode)(jax.random.PRNGKey(42))
+    starts = jax.tree.map(lambda x: x[None], s0)
+    run = fidelity.rollout(env, starts, acts[None])
+    qc = fidelity.replay_in_c(env, run)
+    robot = [env._qadr[j] for j in ("base_x", "base_y", "base_yaw", "lift", "arm")]
+    np.testing.assert_allclose(qc[0, -1, robot], run.qpos[0, -1, robot], atol=2e-3)
+    cup = slice(env._cup_qadr, env._cup_qadr + 3)
+    np.testing.assert_allclose(qc[0, -1, cup], run.qpos[0, -1, cup], atol=5e-3)
 
 
 def test_bad_configuration_refused(env):

@@ -39,7 +39,7 @@ import jax.numpy as jp
 import numpy as np
 
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
-from mjx_stretch.scripted import ScriptedController
+from mjx_stretch.scripted import ScriptedController, grasp_point_action
 from train.cli import ConfigError, parse_config, to_dict
 from train.dataset import TrajectoryDataset, make_dataset, save_dataset
 
@@ -168,7 +168,7 @@ class PushController:
     def act(self, state: Any) -> jax.Array:
         env, cfg, ecfg = self.env, self.config, self.env.config
         f = env.trajectory_features(state)
-        q, grip, cup, goal = f["qpos"], f["gripper_pos"], f["cup_pos"], f["goal_pos"]
+        grip, cup, goal = f["gripper_pos"], f["cup_pos"], f["goal_pos"]
         to_goal = goal[:2] - cup[:2]
         dist = jp.linalg.norm(to_goal)
         u = to_goal / jp.maximum(dist, 1e-6)
@@ -186,14 +186,7 @@ class PushController:
         e_xy = jp.where(pushing, u * jp.minimum(cfg.push_step, dist), e_move)
         e_xy = jp.where(done, 0.0, e_xy)
         z_t = jp.where((at_behind | pushing) & ~done, cfg.push_height, cfg.hover_height)
-        c, s_ = jp.cos(q[2]), jp.sin(q[2])
-        e_b = jp.array([c * e_xy[0] + s_ * e_xy[1], -s_ * e_xy[0] + c * e_xy[1]])
-        dt = ecfg.control_dt
-        drive = jp.clip(cfg.gain * e_b[0] / (ecfg.max_wheel_speed * dt), -1.0, 1.0)
-        arm = jp.clip(cfg.gain * -e_b[1] / (ecfg.max_arm_speed * dt), -1.0, 1.0)
-        lift = jp.clip(cfg.gain * (z_t - grip[2]) / (ecfg.max_lift_speed * dt), -1.0, 1.0)
-        wrist = jp.clip(-cfg.gain * q[5] / (ecfg.max_wrist_speed * dt), -1.0, 1.0)
-        return jp.array([drive, drive, lift, arm, wrist, -1.0])
+        return grasp_point_action(env, state, e_xy, z_t, -1.0, cfg.gain)
 
 
 def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,

@@ -1,19 +1,21 @@
 <!--
-  Hello Robot Stretch RE1 and a cup on the floor, built only from primitive geoms so
-  that MJX collides it quickly.  Numbers and simplifications: ../MODEL.md.
+  Hello Robot Stretch RE1 and a cup on the floor, built from primitive geoms and one
+  convex mesh so that MJX collides it with its native functions.  Numbers and
+  simplifications: ../MODEL.md.
 
   Collision layers (contype / conaffinity bits):
-    1  floor            <-> cup_floor (the cup's 16-sided prism: rests, slides, tips)
-    2  robot pushers    <-> cup_touch (the cup's capsule: fingers, palm, arm, base)
+    1  floor          <-> cup_wall, cup_foot (the cup's 16-sided prism, twice)
+    2  robot pushers  <-> cup_wall (finger pads, palm, arm tube, base bumper)
   Nothing else collides: robot links never touch each other or the floor (joint
-  limits keep them apart), which keeps the contact count at 11
-  (up to 4 cup-floor, one each for 7 capsule pairs).
-  Every collision pair is one MJX supports natively (plane-mesh, capsule-capsule).
+  limits keep them apart).  Pairs: plane-mesh (floor) and capsule-mesh (pushers).
 -->
 <mujoco model="stretch_re1_cup">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.01" integrator="implicitfast" cone="pyramidal" iterations="4"
-          ls_iterations="6">
+  <!-- Elliptic cones with impratio 3 and hard pad contacts keep a held cup from creeping
+       down through the fingers; stiff friction needs a longer line search to converge
+       (MODEL.md, "Physics step"). -->
+  <option timestep="0.01" integrator="implicitfast" cone="elliptic" impratio="3"
+          iterations="8" ls_iterations="20">
     <flag eulerdamp="disable"/>
   </option>
 
@@ -32,6 +34,13 @@
     </default>
     <default class="pusher">
       <geom contype="2" conaffinity="0" group="3" rgba="0.9 0.6 0.1 0.3"/>
+      <default class="pad">
+        <!-- Flat pads: capsules along the pointing direction, two per finger.  Their
+             parameters win over the cup's (priority) and their contact is nearly hard
+             (solimp 0.99), which bounds creep under a held cup's weight. -->
+        <geom type="capsule" size="0.008" condim="4" friction="1.5 0.02 0.0001" priority="1"
+              solimp="0.99 0.99 0.001" rgba="0.2 0.2 0.2 1" group="1"/>
+      </default>
     </default>
   </default>
 
@@ -124,12 +133,8 @@
               <joint name="finger_l" type="slide" axis="1 0 0" range="0 0.045"
                      armature="0.5" damping="1"/>
               <inertial pos="0.01 0 0" mass="0.05" diaginertia="0.00002 0.00002 0.00002"/>
-              <geom name="finger_l" class="pusher" type="capsule" size="0.01"
-                    fromto="0.01 0 0.012 0.01 0 0.032" friction="1.5 0.02 0.0001" condim="4"
-                    rgba="0.2 0.2 0.2 1" group="1"/>
-              <geom name="finger_l_low" class="pusher" type="capsule" size="0.01"
-                    fromto="0.01 0 -0.032 0.01 0 -0.012" friction="1.5 0.02 0.0001" condim="4"
-                    rgba="0.2 0.2 0.2 1" group="1"/>
+              <geom name="pad_l_top" class="pad" fromto="0.008 -0.015 0.02 0.008 0.015 0.02"/>
+              <geom name="pad_l_low" class="pad" fromto="0.008 -0.015 -0.02 0.008 0.015 -0.02"/>
               <geom class="visual" type="box" size="0.008 0.045 0.006" pos="0.012 0.04 0.03"
                     material="body"/>
             </body>
@@ -137,12 +142,8 @@
               <joint name="finger_r" type="slide" axis="-1 0 0" range="0 0.045"
                      armature="0.5" damping="1"/>
               <inertial pos="-0.01 0 0" mass="0.05" diaginertia="0.00002 0.00002 0.00002"/>
-              <geom name="finger_r" class="pusher" type="capsule" size="0.01"
-                    fromto="-0.01 0 0.012 -0.01 0 0.032" friction="1.5 0.02 0.0001" condim="4"
-                    rgba="0.2 0.2 0.2 1" group="1"/>
-              <geom name="finger_r_low" class="pusher" type="capsule" size="0.01"
-                    fromto="-0.01 0 -0.032 -0.01 0 -0.012" friction="1.5 0.02 0.0001" condim="4"
-                    rgba="0.2 0.2 0.2 1" group="1"/>
+              <geom name="pad_r_top" class="pad" fromto="-0.008 -0.015 0.02 -0.008 0.015 0.02"/>
+              <geom name="pad_r_low" class="pad" fromto="-0.008 -0.015 -0.02 -0.008 0.015 -0.02"/>
               <geom class="visual" type="box" size="0.008 0.045 0.006" pos="-0.012 0.04 0.03"
                     material="body"/>
             </body>
@@ -151,32 +152,36 @@
       </body>
     </body>
 
-    <!-- The cup: 7 cm wide, 10 cm tall, 0.2 kg.  For the floor a 16-sided prism
-         (convex mesh: it stands, slides and tips like a cup; MJX's plane-cylinder
-         contact misplaces its points for an exactly upright cylinder at some yaws
-         and launches it), for the robot a capsule of the same radius and height
-         (capsule-capsule is closed form), drawn as a cylinder. -->
+    <!-- The cup: 7 cm wide, 10 cm tall, 0.2 kg, drawn as a cylinder.  It collides as a
+         16-sided prism (vertical walls from base to rim for the robot; it stands, slides
+         and tips on the floor).  MJX gives a plane-mesh pair 4 contacts, a square inside
+         the base; a twin prism turned 45 degrees adds the other 4, so the cup stands on an
+         octagon (92% of the rim's radius) and tips when a real cup would. -->
     <body name="cup" pos="0 -0.55 0.05">
       <freejoint name="cup"/>
       <inertial pos="0 0 -0.005" mass="0.2" diaginertia="0.00022 0.00022 0.00012"/>
-      <geom name="cup_floor" type="mesh" mesh="cup_hull" contype="0" conaffinity="1"
+      <geom name="cup_wall" type="mesh" mesh="cup_hull" contype="0" conaffinity="3"
             friction="0.5 0.005 0.0001" group="3" rgba="1 1 1 0.2"/>
+      <geom name="cup_foot" type="mesh" mesh="cup_hull" euler="0 0 0.785398163" contype="0"
+            conaffinity="1" friction="0.5 0.005 0.0001" group="3" rgba="1 1 1 0.2"/>
       <geom name="cup_shell" class="visual" type="cylinder" size="0.035 0.05" material="cup"/>
-      <geom name="cup_touch" type="capsule" size="0.035 0.015" contype="0" conaffinity="2"
-            friction="1.0 0.005 0.0001" group="3" rgba="1 1 1 0.2"/>
       <geom name="cup_rim" class="visual" type="cylinder" size="0.037 0.004" pos="0 0 0.046"
             rgba="0.95 0.95 0.95 1"/>
     </body>
   </worldbody>
 
-  <!-- Position servos on every joint; the env moves their targets by bounded
-       increments each control step (Assistive Gym's action semantics). -->
+  <!-- The env's commanded joint speeds (one per action channel), carried in the
+       physics state so that an auto-reset restores them with the rest. -->
+  <size nuserdata="6"/>
+
+  <!-- Position servos on every joint; the env moves their targets at bounded speeds
+       and accelerations (the RE1's motion limits). -->
   <actuator>
     <position name="base_x" joint="base_x" kp="2000" kv="400" forcerange="-400 400"
               ctrlrange="-100 100"/>
     <position name="base_y" joint="base_y" kp="2000" kv="400" forcerange="-400 400"
               ctrlrange="-100 100"/>
-    <position name="base_yaw" joint="base_yaw" kp="300" kv="60" forcerange="-100 100"
+    <position name="base_yaw" joint="base_yaw" kp="300" kv="60" forcerange="-250 250"
               ctrlrange="-1000 1000"/>
     <position name="lift" joint="lift" kp="2000" kv="150" forcerange="-200 200"
               ctrlrange="0 1.10"/>
@@ -184,9 +189,22 @@
               ctrlrange="0 0.52"/>
     <position name="wrist_yaw" joint="wrist_yaw" kp="10" kv="1.5" forcerange="-5 5"
               ctrlrange="-1.75 4.0"/>
-    <position name="finger_l" joint="finger_l" kp="300" kv="25" forcerange="-15 15"
-              ctrlrange="-0.02 0.045"/>
-    <position name="finger_r" joint="finger_r" kp="300" kv="25" forcerange="-15 15"
+    <position name="gripper" joint="finger_l" kp="600" kv="50" forcerange="-30 30"
               ctrlrange="-0.02 0.045"/>
   </actuator>
+
+  <!-- One motor drives both fingers through a linkage, so they move as mirror images:
+       a sideways load on a held cup cannot push both fingers aside. -->
+  <equality>
+    <joint name="fingers_mirror" joint1="finger_r" joint2="finger_l" polycoef="0 1 0 0 0"/>
+  </equality>
+
+  <!-- Grasp detection: the number of contacts between each pad and the cup (MJX matches
+       contact sensors by geom only). -->
+  <sensor>
+    <contact name="touch_pad_l_top" geom1="pad_l_top" geom2="cup_wall" data="found" num="1"/>
+    <contact name="touch_pad_l_low" geom1="pad_l_low" geom2="cup_wall" data="found" num="1"/>
+    <contact name="touch_pad_r_top" geom1="pad_r_top" geom2="cup_wall" data="found" num="1"/>
+    <contact name="touch_pad_r_low" geom1="pad_r_low" geom2="cup_wall" data="found" num="1"/>
+  </sensor>
 </mujoco>

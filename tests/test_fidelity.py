@@ -1,0 +1,134 @@
+"""Physics fidelity: what the cup task needs of MJX, checked against MuJoCo's C engine.
+
+Every scenario runs through the env's own step (one compiled rollout shape for all of
+them) and, where a reference is needed, is replayed in the C engine with the same
+servo targets substep by substep: at the env's settings ("same") or at high accuracy
+(2 ms, 50 iterations; "reference").  bench/physics_fidelity.py runs the long versions.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from mjx_stretch import fidelity as F
+from mjx_stretch.env import CupPlacementEnv, EnvConfig
+
+B, T = 4, 30  # one rollout shape: 4 seeds x 3 s
+
+
+@pytest.fixture(scope="module")
+def env() -> CupPlacementEnv:
+    return CupPlacementEnv(EnvConfig())
+
+
+def _keys(seed: int) -> jax.Array:
+    return jax.random.split(jax.random.PRNGKey(seed), B)
+
+
+def _hold(motion: str, settle: int) -> jax.Array:
+    acts = np.array([F.MOTIONS["still"]] * settle + [F.MOTIONS[motion]] * (T - settle),
+                    np.float32)
+    return jp.asarray(np.broadcast_to(acts, (B, T, 6)))
+
+
+@pytest.fixture(scope="module")
+def held_starts(env):
+    return jax.jit(jax.vmap(lambda k: F.held_start(env, k)))(_keys(0))
+
+
+def test_free_space_motion_matches_c(env):
+    """Random smooth actions, cup out of reach: robot joints agree with C to 2 mm."""
+    starts = jax.jit(jax.vmap(lambda k: F.parked_start(env, k, lift=0.7)))(_keys(1))
+    rng = np.random.default_rng(0)
+    acts = np.clip(np.cumsum(rng.normal(0, 0.3, (B, T, 6)), axis=1), -1, 1)
+    acts[..., 2] = np.abs(acts[..., 2])  # lift stays high, away from the cup
+    run = F.rollout(env, starts, jp.asarray(acts, jp.float32))
+    qc = F.replay_in_c(env, run)
+    robot = [env._qadr[j] for j in ("base_x", "base_y", "base_yaw", "lift", "arm",
+                                     "wrist_yaw")]
+    np.testing.assert_allclose(run.qpos[..., robot], qc[..., robot], atol=2e-3)
+    assert not run.unstable.any()
+
+
+@pytest.mark.parametrize("motion", ["still", "drive", "lift", "arm"])
+def test_held_cup_does_not_sag(env, held_starts, motion):
+    """Closed gripper: the lifted cup sinks at most 3 mm in 2 s, in MJX and in C."""
+    settle = 10
+    run = F.rollout(env, held_starts, _hold(motion, settle))
+    assert (F.sag_mm(env, run, settle) > -3.0).all()
+    assert run.grasped[:, -1].all()
+    qc = F.replay_in_c(env, run)
+    rel_c = F.cup_pos(env, qc)[..., 2] - run.grip_z
+    sag_c = 1000 * (rel_c[:, settle:] - rel_c[:, settle:settle + 1]).min(1)
+    assert (sag_c > -3.0).all()
+
+
+def test_turning_with_a_held_cup_slips_outward_at_the_known_rate(env, held_starts):
+    """The remaining simplification (MODEL.md): soft friction lets a cup held at the
+    end of a turning arm drift outward, in both engines; guard its size."""
+    settle = 10
+    run = F.rollout(env, held_starts, _hold("turn", settle))
+    cup = F.cup_pos(env, run.qpos)
+    base = env.joint_positions(run.qpos)
+    radial = np.hypot(cup[..., 0] - base["base_x"], cup[..., 1] - base["base_y"])
+    drift = (radial[:, -1] - radial[:, settle + 10]) / ((T - settle - 10) * 0.1)
+    assert (drift < 0.015).all(), drift  # m/s, at full turning speed (1.9 rad/s)
+
+
+def test_sliding_cup_gains_no_energy(env):
+    """A cup launched at 0.3 m/s slides, loses energy monotonically, never hops or
+    tips, and stops where the C engine at high accuracy stops it."""
+    ang = np.linspace(0, 2 * np.pi, B, endpoint=False)
+    vel = jp.asarray(np.stack([0.3 * np.cos(ang), 0.3 * np.sin(ang), 0 * ang], -1),
+                     jp.float32)
+    starts = jax.jit(jax.vmap(lambda k, v: F.parked_start(env, k, cup_vel=v)))(_keys(2), vel)
+    run = F.rollout(env, starts, jp.zeros((B, T, 6)))
+    e = F.cup_energy(env, run.qpos, run.qvel)
+    assert (np.diff(e, axis=1) < 5e-4).all()  # J: no step gains more than 0.5 mJ
+    z = F.cup_pos(env, run.qpos)[..., 2]
+    assert (z - env._cup_half_height < 1e-3).all()
+    assert (F.cup_up(env, run.qpos)[..., 2] > 0.99).all()
+    qc = F.replay_in_c(env, run, configure=F.reference_settings)
+    slid = np.linalg.norm(F.cup_pos(env, run.qpos)[:, -1, :2] - F.cup_pos(env, run.qpos)[:, 0, :2],
+                          axis=-1)
+    slid_c = np.linalg.norm(F.cup_pos(env, qc)[:, -1, :2] - F.cup_pos(env, qc)[:, 0, :2], axis=-1)
+    # MJX's 10 ms step stops the cup a little early (v^2 / 2 mu g = 9.2 mm here).
+    np.testing.assert_allclose(slid, slid_c, atol=0.004)
+
+
+@pytest.mark.parametrize("tilt, rights_itself", [(0.45, True), (0.8, False)])
+def test_tilted_release_as_the_reference(env, tilt, rights_itself):
+    """Released on its rim below its tipping angle (0.61 rad) the cup rights itself;
+    above it, it falls; the C engine at high accuracy agrees."""
+    az = jp.asarray(np.linspace(0, 2 * np.pi, B, endpoint=False), jp.float32)
+    quats = jax.vmap(lambda a: F.tilt_quat(jp.float32(tilt), a))(az)
+    starts = jax.jit(jax.vmap(lambda k, q: F.parked_start(env, k, cup_quat=q)))(_keys(3), quats)
+    run = F.rollout(env, starts, jp.zeros((B, T, 6)))
+    qc = F.replay_in_c(env, run, configure=F.reference_settings)
+    for q in (run.qpos, qc):
+        upright = F.cup_up(env, q)[:, -1, 2] > 0.99
+        assert upright.all() if rights_itself else not upright.any()
+
+
+@pytest.mark.parametrize("height", [0.03, 0.05])
+def test_push_slides_the_cup_as_c_does(env, height):
+    """The closed gripper pushes the cup low and at mid-height: it slides, barely
+    tilts, and MJX follows the C engine for the second after touch (median within
+    10 mm: a cup that glances off the narrow closed gripper picks a side chaotically)."""
+    starts = jax.jit(jax.vmap(lambda k: F.push_start(env, k, height)))(_keys(4))
+    acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (B, T, 1))
+    run = F.rollout(env, starts, acts)
+    tilt = np.degrees(np.arccos(np.clip(F.cup_up(env, run.qpos)[..., 2], -1, 1)))
+    assert (tilt.max(1) < 15).all(), tilt.max(1)
+    slid = np.linalg.norm(F.cup_pos(env, run.qpos)[:, -1, :2] - F.cup_pos(env, run.qpos)[:, 0, :2],
+                          axis=-1)
+    assert (slid > 0.2).all()
+    qc = F.replay_in_c(env, run)
+    t0 = F.first_touch(env, run.qpos)
+    assert (t0 >= 0).all()
+    dev = [np.abs(F.cup_pos(env, run.qpos)[b, t0[b]:t0[b] + 11]
+                  - F.cup_pos(env, qc)[b, t0[b]:t0[b] + 11]).max() for b in range(B)]
+    assert np.median(dev) < 0.010, dev
