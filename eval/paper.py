@@ -88,7 +88,7 @@ def cpu_config() -> PaperConfig:
     tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=8_192, num_evals=2,
                                eval_episodes=8, min_replay_size=512)
     return PaperConfig(
-        env=EnvConfig(episode_length=50), small_pairs=10, large_pairs=30,
+        env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
         eval_episodes=64, rated_episodes=12, trials=20,
         baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
         rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1,

@@ -112,8 +112,8 @@ class EnvConfig:
     max_wrist_accel: float = 10.0  # rad/s^2
     max_gripper_accel: float = 1.0  # m/s^2 of half aperture
     wheel_separation: float = 0.3153  # m
-    # A target may lead its joint by the servo's tracking lag at full speed plus this
-    # margin (m or rad), so a blocked joint does not wind up its target.
+    # A target may lead its joint by the servo's tracking lag at full speed, one control
+    # step of travel, and this margin (m or rad), so a blocked joint does not wind up.
     target_lag_margin: float = 0.05
     # Instability guard: beyond these the episode ends with `unstable`.
     max_qvel: float = 50.0
@@ -229,8 +229,9 @@ class CupPlacementEnv(Env):
         """How far each servo target (base x, y, yaw, lift, arm, wrist) may lead its joint.
 
         A position servo tracking a target that moves at speed v lags it by
-        (kv + damping) * v / kp; the cap is that lag at the joint's top speed plus a
-        margin, so the RE1's top speeds are reachable and a blocked joint's target stops.
+        (kv + damping) * v / kp, and the target is set a whole control step ahead; the
+        cap is both at the joint's top speed plus a margin, so the RE1's top speeds are
+        reachable and a blocked joint's target stops.
         """
         cfg, m = self.config, self.mj_model
         base_omega = 2.0 * cfg.max_wheel_speed / cfg.wheel_separation
@@ -242,7 +243,7 @@ class CupPlacementEnv(Env):
             a = self._act[name]
             kp, kv = float(m.actuator_gainprm[a, 0]), -float(m.actuator_biasprm[a, 2])
             damping = float(m.dof_damping[self._vadr[name]])
-            caps.append((kv + damping) * v / kp + cfg.target_lag_margin)
+            caps.append((kv + damping) * v / kp + v * cfg.control_dt + cfg.target_lag_margin)
         return jp.array(caps, jp.float32)
 
     # -- brax Env API ---------------------------------------------------------------
