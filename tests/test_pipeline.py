@@ -18,7 +18,7 @@ from eval import paper
 from train import cli, rlhf
 
 TOY = [
-    "--env.episode_length=50", "--small_pairs=6", "--large_pairs=10", "--eval_episodes=16",
+    "--env.episode_length=80", "--small_pairs=6", "--large_pairs=10", "--eval_episodes=16",
     "--rated_episodes=6", "--trials=5", "--collect_batch=16",
     "--baseline_sac.num_timesteps=2048", "--baseline_sac.num_evals=2",
     "--rlhf_sac.num_timesteps=1024", "--rlhf_sac.num_evals=1",
