@@ -68,6 +68,11 @@ def test_presets_valid_and_invalid_config_named():
         dataclasses.replace(sac.cpu_preset(), batch_size=24).validate(1)
     with pytest.raises(ValueError, match="not divisible by 2 devices"):
         dataclasses.replace(sac.tiny_preset(), num_envs=3, batch_size=3).validate(2)
+    for field, bad, named in (("learning_rate", -1e-3, "learning_rate must be a positive"),
+                              ("discounting", 1.5, r"discounting must be in \(0, 1\]"),
+                              ("hidden_sizes", (), "hidden_sizes must be one or more")):
+        with pytest.raises(ValueError, match=named):
+            dataclasses.replace(sac.tiny_preset(), **{field: bad}).validate(1)
 
 
 # ----------------------------------------------------------------------------------

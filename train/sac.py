@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -128,6 +129,15 @@ class SACConfig:
             problems.append(f"init_alpha must be positive (got {self.init_alpha})")
         if self.episode_length is not None and self.episode_length <= 0:
             problems.append(f"episode_length must be positive (got {self.episode_length})")
+        for name in ("learning_rate", "alpha_learning_rate", "reward_scaling"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                problems.append(f"{name} must be a positive number (got {v})")
+        if not (math.isfinite(self.discounting) and 0.0 < self.discounting <= 1.0):
+            problems.append(f"discounting must be in (0, 1] (got {self.discounting})")
+        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
+            problems.append(f"hidden_sizes must be one or more positive widths (got "
+                            f"{tuple(self.hidden_sizes)})")
         if problems:
             raise ValueError("invalid SACConfig: " + "; ".join(problems))
 
