@@ -15,7 +15,9 @@ if [ -d .baseline ]; then
     --steps=50 --out=$OUT/env_baseline.json 2>&1 | grep -v -i warp)
 fi
 timeout ${NEW_S:-240} python -m bench.env_throughput --batches=$B --steps=50 \
-  --rewards=hand,learned --scripted_episodes=1000 --out=$OUT/env_new.json 2>&1 | grep -v -i warp
-timeout ${FID_S:-200} python -m bench.physics_fidelity --seeds=16 --hold_s=20 \
-  --out=$OUT/physics.json 2>&1 | grep -v -i warp
+  --rewards=${REWARDS:-hand,learned} --scripted_episodes=1000 --out=$OUT/env_new.json 2>&1 | grep -v -i warp
+if [ "${FID_S:-200}" != 0 ]; then
+  timeout ${FID_S:-200} python -m bench.physics_fidelity --seeds=16 --hold_s=20 \
+    --out=$OUT/physics.json 2>&1 | grep -v -i warp
+fi
 ls -la $OUT

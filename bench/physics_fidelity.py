@@ -9,11 +9,13 @@ Tables:
   full-speed motion (mjx_stretch.fidelity.MOTIONS): worst sag in the grip over the
   seeds, seeds that sagged more than 5 mm, seeds still holding at the end; the same
   servo targets replayed in C.
-- sliding: cups launched at 0.1-0.5 m/s: energy gain, hop height, tipped, distance
-  slid, against C at high accuracy (2 ms, 50 iterations).
+- sliding: cups launched at 0.1-0.5 m/s: energy gain (the most the cup's energy ever
+  exceeds its start), hop height, tipped, distance slid, against C at high accuracy
+  (2 ms, 50 iterations).
 - tilted: released on the rim at 0.3-0.8 rad: fraction upright at the end, MJX and C.
-- push: the closed gripper pushes at 1.5-9.5 cm: max tilt, knocked over, and the MJX-C
-  distance over the second after first touch (same settings).
+- push: the closed gripper pushes with its grasp point at 4.5 cm (the lowest it
+  reaches) to 9.5 cm: max tilt, knocked over, and the MJX-C distance over the second
+  after first touch (same settings).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def sliding(env: CupPlacementEnv, seeds: int) -> list[dict]:
         slid = lambda q: np.linalg.norm(  # noqa: E731
             F.cup_pos(env, q)[:, -1, :2] - F.cup_pos(env, q)[:, 0, :2], axis=-1)
         rows.append({"speed_m_s": speed,
-                     "max_energy_gain_mJ": float(1000 * np.diff(e, axis=1).max()),
+                     "max_energy_gain_mJ": float(1000 * (e - e[:, :1]).max()),
                      "max_hop_mm": float(1000 * (F.cup_pos(env, run.qpos)[..., 2]
                                                  - env._cup_half_height).max()),
                      "tipped": int((F.cup_up(env, run.qpos)[..., 2].min(1) < 0.9).sum()),
@@ -95,7 +97,8 @@ def push(env: CupPlacementEnv, seeds: int) -> list[dict]:
     keys = jax.random.split(jax.random.PRNGKey(3), seeds)
     acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (seeds, 20, 1))
     rows = []
-    for h in (0.015, 0.03, 0.05, 0.065, 0.08, 0.095):
+    # The grasp point reaches down to 4.5 cm (lift at 0): the lowest push a robot makes.
+    for h in (0.045, 0.05, 0.065, 0.08, 0.095):
         run = F.rollout(env, jax.jit(jax.vmap(lambda k, h=h: F.push_start(env, k, h)))(keys),
                         acts)
         qc = F.replay_in_c(env, run)

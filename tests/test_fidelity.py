@@ -87,7 +87,7 @@ def test_sliding_cup_gains_no_energy(env):
     starts = jax.jit(jax.vmap(lambda k, v: F.parked_start(env, k, cup_vel=v)))(_keys(2), vel)
     run = F.rollout(env, starts, jp.zeros((B, T, 6)))
     e = F.cup_energy(env, run.qpos, run.qvel)
-    assert (np.diff(e, axis=1) < 5e-4).all()  # J: no step gains more than 0.5 mJ
+    assert ((e - e[:, :1]) < 5e-4).all()  # J: never 0.5 mJ above its start
     z = F.cup_pos(env, run.qpos)[..., 2]
     assert (z - env._cup_half_height < 1e-3).all()
     assert (F.cup_up(env, run.qpos)[..., 2] > 0.99).all()
@@ -113,11 +113,12 @@ def test_tilted_release_as_the_reference(env, tilt, rights_itself):
         assert upright.all() if rights_itself else not upright.any()
 
 
-@pytest.mark.parametrize("height", [0.03, 0.05])
+@pytest.mark.parametrize("height", [0.05, 0.065])
 def test_push_slides_the_cup_as_c_does(env, height):
-    """The closed gripper pushes the cup low and at mid-height: it slides, barely
-    tilts, and MJX follows the C engine for the second after touch (median within
-    10 mm: a cup that glances off the narrow closed gripper picks a side chaotically)."""
+    """The closed gripper pushes the cup low (its grasp point reaches down to 4.5 cm)
+    and at mid-height: it slides, barely tilts, and MJX follows the C engine for the
+    second after touch (median within 10 mm: a cup that glances off the narrow closed
+    gripper picks a side chaotically)."""
     starts = jax.jit(jax.vmap(lambda k: F.push_start(env, k, height)))(_keys(4))
     acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (B, T, 1))
     run = F.rollout(env, starts, acts)
