@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from eval.stats import PAPER, t_tests, two_proportion_z_test, wilson_interval
+from eval.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
 from mjx_stretch.env import EnvConfig
 from train import cli, sac
 from train import run_dir as rd
@@ -82,6 +82,12 @@ class PaperConfig:
     def policy_list(self) -> tuple[str, ...]:
         return tuple(p.strip() for p in self.policies.split(",") if p.strip())
 
+
+
+def _p(p: float) -> str:
+    """'= 0.0012' or '< 1e-300' after a p in a table cell."""
+    text = format_p(p)
+    return text if text.startswith("<") else f"= {text}"
 
 def cpu_config() -> PaperConfig:
     """A full report within minutes on two CPU cores (the numbers mean little)."""
@@ -307,8 +313,8 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
             z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
             zN = two_proportion_z_test(*bN, k, n)
             stats[name] = {"z20": dataclasses.asdict(z20), "zN": dataclasses.asdict(zN)}
-            cells += [f"z = {z20.z:.2f}, p = {z20.p_value:.2g}",
-                      f"z = {zN.z:.2f}, p = {zN.p_value:.2g}"]
+            cells += [f"z = {z20.z:.2f}, p {_p(z20.p_value)}",
+                      f"z = {zN.z:.2f}, p {_p(zN.p_value)}"]
         rows.append(cells)
     return header, rows, stats
 
@@ -336,8 +342,8 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
         else:
             t = t_tests(h["ratings"], base)
             stats[name] = dataclasses.asdict(t)
-            cells += [f"t = {t.student_t:.2f}, p = {t.student_p:.2g}",
-                      f"t = {t.welch_t:.2f}, p = {t.welch_p:.2g}"]
+            cells += [f"t = {t.student_t:.2f}, p {_p(t.student_p)}",
+                      f"t = {t.welch_t:.2f}, p {_p(t.welch_p)}"]
         cells.append(f"{h['score_mean']:.2f}")
         rows.append(cells)
     return header, rows, stats

@@ -32,11 +32,33 @@ class ZTest:
         return self.successes_b / self.n_b
 
 
+def _check_count(name: str, k: float, n: float) -> None:
+    """Successes and episodes must be whole numbers with 0 <= k <= n."""
+    for what, v in (("successes", k), ("n", n)):
+        if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) or (
+                isinstance(v, (float, np.floating)) and math.isfinite(v) and v == int(v))):
+            raise ValueError(f"{name}: {what} must be a whole number, got {v!r}")
+    if n < 0 or not 0 <= k <= n:
+        raise ValueError(f"{name}: need 0 <= successes <= n, got {k}/{n}")
+
+
+def format_p(p: float) -> str:
+    """A p-value for a table: two significant digits, and never a bare 0 (a p-value
+    that underflows double precision is reported as below its smallest value)."""
+    if not math.isfinite(p):
+        return "nan"
+    return f"{p:.2g}" if p >= 1e-300 else "< 1e-300"
+
+
 def two_proportion_z_test(successes_a: int, n_a: int, successes_b: int, n_b: int) -> ZTest:
-    """Pooled two-proportion z-test, two-sided (the test the paper reports)."""
-    for name, k, n in (("a", successes_a, n_a), ("b", successes_b, n_b)):
-        if n <= 0 or not 0 <= k <= n:
-            raise ValueError(f"group {name}: need 0 <= successes <= n and n > 0, got {k}/{n}")
+    """Pooled two-proportion z-test, two-sided (the test the paper reports).
+
+    Sign convention, everywhere in this project: z > 0 when group a's rate is higher.
+    """
+    for name, k, n in (("group a", successes_a, n_a), ("group b", successes_b, n_b)):
+        _check_count(name, k, n)
+        if n == 0:
+            raise ValueError(f"{name}: no episodes")
     pooled = (successes_a + successes_b) / (n_a + n_b)
     se = math.sqrt(pooled * (1 - pooled) * (1 / n_a + 1 / n_b))
     diff = successes_a / n_a - successes_b / n_b
@@ -65,9 +87,23 @@ class TTest:
 
 def t_tests_from_summary(mean_a: float, sd_a: float, n_a: int,
                          mean_b: float, sd_b: float, n_b: int) -> TTest:
-    """Student (pooled variance) and Welch two-sample t-tests, two-sided."""
+    """Student (pooled variance) and Welch two-sample t-tests, two-sided.
+
+    Degenerate samples get defined results: two groups without spread give t = 0 and
+    p = 1 when their means agree, and t = +-inf with p = 0 when they differ.
+    """
     if n_a < 2 or n_b < 2:
         raise ValueError(f"t-tests need at least 2 ratings a group, got {n_a} and {n_b}")
+    for name, v in (("mean_a", mean_a), ("sd_a", sd_a), ("mean_b", mean_b), ("sd_b", sd_b)):
+        if not math.isfinite(v):
+            raise ValueError(f"t-tests: {name} is not finite ({v})")
+    if sd_a < 0 or sd_b < 0:
+        raise ValueError(f"t-tests: a standard deviation cannot be negative ({sd_a}, {sd_b})")
+    if sd_a == 0 and sd_b == 0:
+        same = mean_a == mean_b
+        t = 0.0 if same else math.copysign(math.inf, mean_a - mean_b)
+        p = 1.0 if same else 0.0
+        return TTest(mean_a, sd_a, n_a, mean_b, sd_b, n_b, t, p, t, p, math.nan)
     s = sps.ttest_ind_from_stats(mean_a, sd_a, n_a, mean_b, sd_b, n_b, equal_var=True)
     w = sps.ttest_ind_from_stats(mean_a, sd_a, n_a, mean_b, sd_b, n_b, equal_var=False)
     va, vb = sd_a**2 / n_a, sd_b**2 / n_b
@@ -79,6 +115,8 @@ def t_tests_from_summary(mean_a: float, sd_a: float, n_a: int,
 def t_tests(a: Sequence[float], b: Sequence[float]) -> TTest:
     """Both t-tests on raw ratings (sample standard deviations, ddof=1)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("t-tests: ratings must be finite numbers")
     return t_tests_from_summary(float(a.mean()), float(a.std(ddof=1)), len(a),
                                 float(b.mean()), float(b.std(ddof=1)), len(b))
 
@@ -87,9 +125,11 @@ def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[floa
     """95% Wilson score interval of a success rate; (nan, nan) for no episodes.
 
     Chosen over the normal (Wald) interval because it stays inside [0, 1] and keeps
-    its coverage at rates near 0 or 1, which is where a good policy lives.
+    its coverage at rates near 0 or 1, which is where a good policy lives.  Counts that
+    are not whole numbers with 0 <= successes <= n are refused.
     """
-    if n <= 0:
+    _check_count("wilson_interval", successes, n)
+    if n == 0:
         return (float("nan"), float("nan"))
     p = successes / n
     denom = 1 + z**2 / n

@@ -2,9 +2,17 @@
 
 import math
 
+import numpy as np
 import pytest
 
-from eval.stats import PAPER, t_tests, t_tests_from_summary, two_proportion_z_test, wilson_interval
+from eval.stats import (
+    PAPER,
+    format_p,
+    t_tests,
+    t_tests_from_summary,
+    two_proportion_z_test,
+    wilson_interval,
+)
 
 
 def test_z_test_reproduces_the_papers_p_value():
@@ -38,10 +46,38 @@ def test_t_tests_on_the_papers_humanness_summary():
 def test_t_tests_from_raw_match_summary():
     a, b = [1, 1, 2, 1, 1, 2], [3, 2, 4, 3, 3]
     raw = t_tests(a, b)
+    summary = t_tests_from_summary(float(np.mean(a)), float(np.std(a, ddof=1)), len(a),
+                                   float(np.mean(b)), float(np.std(b, ddof=1)), len(b))
+    for field in ("student_t", "student_p", "welch_t", "welch_p", "welch_df"):
+        assert getattr(raw, field) == pytest.approx(getattr(summary, field), rel=1e-12), field
     assert raw.mean_a == pytest.approx(8 / 6)
     assert raw.student_p < 0.01
     with pytest.raises(ValueError, match="at least 2"):
         t_tests([1], [2, 3])
+
+
+def test_degenerate_samples_get_defined_results_or_a_clear_error():
+    same = t_tests([3, 3, 3], [3, 3])
+    assert (same.student_t, same.student_p, same.welch_p) == (0.0, 1.0, 1.0)
+    apart = t_tests([4, 4, 4], [2, 2])
+    assert apart.student_t == math.inf and apart.student_p == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        t_tests([1, float("nan"), 2], [1, 2])
+    with pytest.raises(ValueError, match="negative"):
+        t_tests_from_summary(1.0, -0.5, 10, 2.0, 0.5, 10)
+    for k, n, named in ((11, 10, "0 <= successes <= n"), (2.5, 10, "whole number"),
+                        (float("nan"), 10, "whole number"), (-1, 10, "0 <= successes")):
+        with pytest.raises(ValueError, match=named):
+            wilson_interval(k, n)
+    with pytest.raises(ValueError, match="whole number"):
+        two_proportion_z_test(3, 10.5, 4, 10)
+
+
+def test_p_values_never_print_as_zero():
+    assert format_p(0.0) == "< 1e-300" and format_p(1e-320) == "< 1e-300"
+    assert format_p(2.5e-15) == "2.5e-15" and format_p(0.76) == "0.76"
+    z = two_proportion_z_test(999, 1000, 1, 1000)  # z > 0: group a's rate is higher
+    assert z.z > 0 and format_p(z.p_value) == "< 1e-300"
 
 
 def test_wilson_interval():
