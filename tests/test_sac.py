@@ -465,3 +465,34 @@ def test_baseline_config_parsing():
     assert cfg.sac.batch_size == 512 and cfg.sac.num_envs == sac.gpu_preset().num_envs
     assert cfg.env.episode_length == 50
     assert extra["run_root"] == "r"
+
+
+def test_metrics_file_damage_is_named_not_dropped(tmp_path, capsys):
+    """A torn last line (a kill mid-append) is skipped with a warning; a garbled line
+    anywhere else stops the read, naming the line, so no resume rewrites it away."""
+    path = tmp_path / rd.METRICS_FILE
+    path.write_text('{"step": 0}\n{"step": 10}\n{"step": 2')
+    assert [r["step"] for r in rd.read_metrics(tmp_path)] == [0, 10]
+    assert "torn last line" in capsys.readouterr().err
+    path.write_text('{"step": 0}\nnot json\n{"step": 20}\n')
+    with pytest.raises(rd.RunDirError, match=r"metrics.jsonl:2 is not a JSON record"):
+        rd.truncate_metrics(tmp_path, 10)
+    assert path.read_text() == '{"step": 0}\nnot json\n{"step": 20}\n'  # untouched
+
+
+def test_epoch_record_is_written_before_its_checkpoint(tmp_path, monkeypatch):
+    """Kill between the two: the record survives; a resume drops it (past the last
+    checkpoint) and writes the epoch again, so nothing is lost or duplicated."""
+    order = []
+    real_append = rd.append_metrics
+    monkeypatch.setattr(rd, "append_metrics",
+                        lambda p, r: (order.append(("metrics", r.get("epoch"))),
+                                      real_append(p, r)))
+    real_save = rd.Checkpoints.save
+    monkeypatch.setattr(rd.Checkpoints, "save",
+                        lambda self, step, items: (order.append(("checkpoint", step)),
+                                                   real_save(self, step, items)))
+    cfg = dataclasses.replace(sac.tiny_preset(), num_evals=2, checkpoint_every=1)
+    sac.train(PointMassEnv(), cfg, tmp_path / "run", verbose=False)
+    saved = [i for i, (kind, _) in enumerate(order) if kind == "checkpoint"]
+    assert saved and all(order[i - 1][0] == "metrics" for i in saved), order

@@ -22,6 +22,7 @@ import importlib
 import json
 import math
 import os
+import sys
 import tempfile
 import typing
 from collections.abc import Iterable, Mapping, Sequence
@@ -221,16 +222,31 @@ def check_resume_config(
 # Metrics
 # --------------------------------------------------------------------------------------
 def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
-    """All records of metrics.jsonl (a torn last line from a kill is skipped)."""
+    """All records of metrics.jsonl.
+
+    A last line without its newline is what a kill mid-append leaves: it was never
+    acknowledged, so it is skipped, with a warning.  Any other line that is not a JSON
+    record is damage this code did not make: refused, naming the line, so a resume
+    never rewrites the file without it.
+    """
     path = Path(run_dir) / METRICS_FILE
     if not path.exists():
         return []
+    text = path.read_text()
+    lines = text.split("\n")
     records = []
-    for line in path.read_text().splitlines():
+    for i, line in enumerate(lines):
+        if not line:
+            continue
         try:
             records.append(json.loads(line))
         except json.JSONDecodeError:
-            continue
+            if i == len(lines) - 1:  # no newline after it: a torn append
+                print(f"[run_dir] {path}: skipped a torn last line (a write cut off by a "
+                      "kill)", file=sys.stderr)
+                continue
+            raise RunDirError(f"{path}:{i + 1} is not a JSON record; fix or delete that "
+                              "line (a resume would otherwise lose it)") from None
     return records
 
 

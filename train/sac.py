@@ -943,15 +943,21 @@ def train(
             t_eval = time.perf_counter()
             record.update(_eval_record(trainer, state, reward_params, epoch + 1))
             record["time/eval_s"] = time.perf_counter() - t_eval
-            if run_path is not None and ckpts is not None:
-                if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == trainer.num_epochs:
-                    ckpts.save(step, _checkpoint_items(state, cfg.checkpoint_replay))
-                    last_ckpt = step
-                    record["checkpoint"] = step
+            save = run_path is not None and ckpts is not None and (
+                (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == trainer.num_epochs)
+            if save:
+                record["checkpoint"] = step
             record["walltime"] = wall_offset + time.perf_counter() - t_start
             history.append(record)
+            # The record is written before its checkpoint: a kill between the two leaves
+            # a record past the last checkpoint, which a resume drops and writes again;
+            # the other order lost the epoch's record for good.
             if log_path is not None:
                 rd.append_metrics(log_path, record)
+            if save:
+                ckpts.save(step, _checkpoint_items(state, cfg.checkpoint_replay))
+                last_ckpt = step
+            if log_path is not None:
                 rd.plot_curves(log_path, history)
             epochs_done += 1
             if verbose:
