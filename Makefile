@@ -30,10 +30,12 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+# Tests compile the same env programs many times over (and the study twice): a
+# compilation cache inside the repo (git-ignored, safe to delete) compiles each once.
 test: $(VENV)/.installed
 	bash tests/browser_deps.sh
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q tests
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(PY) -m pytest -q --durations=15 tests
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

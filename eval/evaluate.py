@@ -301,6 +301,15 @@ class EvalConfig:
     video_episodes: int = 4
     out: str | None = None  # default: <run_dir>/eval.json
 
+    def __post_init__(self) -> None:
+        # Checked here, before a checkpoint is loaded or anything compiles.
+        if self.n_episodes <= 0:
+            raise ValueError(f"--n_episodes must be positive, got {self.n_episodes}")
+        if self.chunk_size is not None and self.chunk_size <= 0:
+            raise ValueError(f"--chunk_size must be positive, got {self.chunk_size}")
+        if self.video_episodes < 0:
+            raise ValueError(f"--video_episodes cannot be negative, got {self.video_episodes}")
+
 
 def main(argv: Sequence[str] | None = None) -> EvalResult:
     """Evaluate a run directory's latest checkpoint and write eval JSON."""
@@ -333,4 +342,7 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
 
 
 if __name__ == "__main__":
-    main()
+    from train import cli as _cli
+    from train import run_dir as _rd
+
+    _cli.run_main(main, "eval.evaluate", (_rd.RunDirError, FileNotFoundError, ValueError))

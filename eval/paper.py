@@ -585,4 +585,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, "eval.paper", (rd.RunDirError, FileNotFoundError))

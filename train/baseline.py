@@ -20,6 +20,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from train import cli, sac
 from train import distributed as dist
@@ -72,6 +74,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Train, evaluate, write eval.json; returns its contents."""
     cfg, extra = parse_args(sys.argv[1:] if argv is None else argv)
     resume = extra.get("resume")
+    # Refuse a config the loop cannot run before a run directory exists for it.
+    cfg.sac.validate(len(jax.devices()))
     # The same new directory on every process of a multi-host run (docs/MULTIHOST.md).
     run_path = Path(resume) if resume else dist.shared_run_dir(
         extra.get("run_root", "runs"), f"baseline-{extra['preset']}")
@@ -134,4 +138,4 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, "train.baseline", (rd.RunDirError, FileNotFoundError, ValueError))

@@ -136,3 +136,22 @@ def parse_config(
 def to_dict(config: Any) -> dict[str, Any]:
     """A JSON-ready dict of a (nested) config dataclass."""
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def run_main(main: Callable[[], Any], prog: str,
+             user_errors: tuple[type[BaseException], ...] = ()) -> None:
+    """Run an entry point: a user's mistake ends in one line naming it, exit status 2.
+
+    ``user_errors`` (besides ConfigError) are the exceptions that mean bad input, not a
+    bug; their message is the whole story.  STRETCH_DEBUG=1 shows the traceback too.
+    """
+    import os
+    import sys
+
+    try:
+        main()
+    except (ConfigError, *user_errors) as e:
+        if os.environ.get("STRETCH_DEBUG") == "1":
+            raise
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

@@ -266,6 +266,18 @@ def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ driver
+def preflight(cfg: RLHFConfig) -> None:
+    """Every stage's inputs, checked before the first stage runs: a missing dataset,
+    label directory or fine-tune source must not surface after collection, labelling
+    and reward training."""
+    for name in ("dataset", "labels"):
+        path = getattr(cfg, name)
+        if path and not Path(path).exists():
+            raise cli.ConfigError(f"--{name}={path}: no such file or directory")
+    if cfg.variant == "finetune" and "sac" in cfg.stages:
+        sac.check_source_run(Path(cfg.baseline_run), cfg.sac, CupPlacementEnv(cfg.env))
+
+
 def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
         programs: dict[str, Any] | None = None) -> tuple[dict[str, Any], Any]:
     """All configured stages and rounds in ``run_dir``.
@@ -274,6 +286,7 @@ def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
     programs another run with the same SAC config and reward architecture reuses;
     ``programs`` likewise carries compiled collection rollouts between runs.
     """
+    preflight(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     rd.write_json_atomic(run_dir / "rlhf_config.json", cli.to_dict(cfg))
     datasets: list[Path] = []
@@ -319,4 +332,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, "train.rlhf", (rd.RunDirError, FileNotFoundError))

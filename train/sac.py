@@ -731,6 +731,18 @@ def _check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
 _NETWORK_FIELDS = ("hidden_sizes", "layer_norm", "normalize_observations")
 
 
+def check_source_run(source: Path, cfg: SACConfig, env: Any) -> None:
+    """Refuse, before anything runs, a run to start from that has no checkpoint or
+    whose networks do not fit (a fine-tune's source, checked by its callers up front)."""
+    _check_init_from(source, cfg, env)
+    ckpts = rd.Checkpoints(source, read_only=True)
+    try:
+        if ckpts.latest_step() is None:
+            raise rd.RunDirError(f"cannot initialise from {source}: it has no checkpoint")
+    finally:
+        ckpts.close()
+
+
 def _check_init_from(source: Path, cfg: SACConfig, env: Any) -> None:
     """Refuse (before compiling anything) a source run whose networks do not fit."""
     desc = rd.read_config(source)

@@ -1,0 +1,33 @@
+"""Bad input on the command line: one line naming the problem, exit status 2, no
+traceback, and nothing expensive (no collection, no compile) before it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "STRETCH_DEBUG"}
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          cwd=cwd, env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
+
+
+@pytest.mark.parametrize("args, named", [
+    (("eval.evaluate", "--run_dir=nowhere", "--n_episodes=0"), "--n_episodes must be positive"),
+    (("train.rlhf", "--variant=finetune", "--baseline_run=nowhere", "--run_dir=r"),
+     "nowhere"),
+    (("train.rlhf", "--dataset=no/such/dataset", "--run_dir=r"), "--dataset=no/such/dataset"),
+    (("train.baseline", "--sac.learning_rate=-1", "--run_root=r"), "learning_rate"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, named):
+    out = _cli(*args, cwd=tmp_path)
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    lines = [ln for ln in out.stderr.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and named in lines[0], out.stderr[-2000:]
+    assert "Traceback" not in out.stderr
+    assert not (tmp_path / "r" / "dataset").exists()  # refused before collecting
+    assert not list((tmp_path / "r").glob("baseline-*"))  # no run directory left behind
