@@ -414,23 +414,52 @@ def test_load_policy_errors_name_the_path(tiny_run, tmp_path):
         sac.load_policy(corrupt)
 
 
-def test_resume_from_corrupt_checkpoint_names_it_keeps_files_and_closes_orbax(
+def _garble(step_dir: Path) -> None:
+    for f in step_dir.rglob("*"):
+        if f.is_file() and f.suffix != ".json":
+            f.write_bytes(b"\x00garbage")
+
+
+def test_resume_falls_back_past_a_corrupt_latest_checkpoint_and_keeps_it(
+        tiny_run, tmp_path, capsys):
+    """A garbled newest checkpoint: resume names it, sets it aside (not deleted), goes on
+    from the one before and ends where the uninterrupted run ended."""
+    env, cfg, trainer, run, full = tiny_run
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(run, corrupt)
+    _garble(corrupt / "checkpoints" / "1024")
+    garbled = sorted(p.read_bytes() for p in (corrupt / "checkpoints" / "1024").rglob("*")
+                     if p.is_file())
+    result = sac.train(env, cfg, corrupt, resume=True, trainer=trainer, verbose=False)
+    err = capsys.readouterr().err
+    assert "checkpoints/1024 is corrupt" in err and "resumed from step 512" in err, err
+    aside = corrupt / rd.CORRUPT_CHECKPOINT_DIR / "1024"
+    assert sorted(p.read_bytes() for p in aside.rglob("*") if p.is_file()) == garbled
+    leaves_close(result.params, full.params, rtol=0, atol=0)
+    steps = [r["step"] for r in rd.read_metrics(corrupt) if "event" not in r]
+    assert steps == sorted(set(steps)), steps  # every epoch once: none lost, none twice
+
+
+def test_resume_with_no_intact_checkpoint_names_them_keeps_files_and_closes_orbax(
         tiny_run, tmp_path, monkeypatch):
     env, cfg, trainer, run, _ = tiny_run
     corrupt = tmp_path / "corrupt"
     shutil.copytree(run, corrupt)
-    for f in (corrupt / "checkpoints" / "1024").rglob("*"):
-        if f.is_file() and f.suffix != ".json":
-            f.write_bytes(b"\x00garbage")
+    for step_dir in (corrupt / "checkpoints").iterdir():
+        if step_dir.name.isdigit():
+            _garble(step_dir)
     before = (corrupt / "metrics.jsonl").read_bytes()
     closed = []
     real_close = rd.Checkpoints.close
     monkeypatch.setattr(rd.Checkpoints, "close", lambda self: (closed.append(1),
                                                                 real_close(self)))
-    with pytest.raises(rd.CheckpointError, match=str(corrupt / "checkpoints")):
+    with pytest.raises(rd.CheckpointError, match="no checkpoint in .* restores") as e:
         sac.train(env, cfg, corrupt, resume=True, trainer=trainer, verbose=False)
+    assert "checkpoints/1024" in str(e.value) and "checkpoints/512" in str(e.value)
+    assert len(str(e.value)) < 1500, "orbax's internals leaked into the message"
     assert closed, "the failed restore left orbax's checkpoint manager open"
     assert (corrupt / "metrics.jsonl").read_bytes() == before
+    assert not (corrupt / rd.CORRUPT_CHECKPOINT_DIR).exists()  # nothing moved
 
 
 # ----------------------------------------------------------------------------------
@@ -465,6 +494,29 @@ def test_baseline_config_parsing():
     assert cfg.sac.batch_size == 512 and cfg.sac.num_envs == sac.gpu_preset().num_envs
     assert cfg.env.episode_length == 50
     assert extra["run_root"] == "r"
+
+
+def test_resume_needs_only_the_run_dir(tmp_path):
+    """--resume=DIR rebuilds the run's own config (overrides, preset and all); a changed
+    preset is refused naming it, and an unchanged override beside it is fine."""
+    pytest.importorskip("mjx_stretch.env")
+    from mjx_stretch.env import CupPlacementEnv
+    from train import baseline
+    from train import cli as cli_mod
+
+    started, _ = baseline.parse_args(["--preset=gpu", "--sac.batch_size=384",
+                                      "--env.episode_length=60", "--eval_episodes=77"])
+    desc = sac._run_description(
+        CupPlacementEnv(started.env), started.sac,
+        {"command": "train.baseline", "preset": "gpu",
+         "baseline": {"eval_episodes": 77, "eval_seed": started.eval_seed}})
+    rd.write_json_atomic(tmp_path / rd.CONFIG_FILE, desc)
+    cfg, extra = baseline.parse_args([f"--resume={tmp_path}"])
+    assert cfg == started and extra["preset"] == "gpu"
+    again, _ = baseline.parse_args([f"--resume={tmp_path}", "--sac.batch_size=384"])
+    assert again == started
+    with pytest.raises(cli_mod.ConfigError, match="is a 'gpu' run"):
+        baseline.parse_args([f"--resume={tmp_path}", "--preset=cpu"])
 
 
 def test_metrics_file_damage_is_named_not_dropped(tmp_path, capsys):

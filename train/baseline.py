@@ -53,20 +53,43 @@ PRESETS = {"cpu": cpu_config, "gpu": gpu_config}
 _PASSTHROUGH = ("run_root", "resume")
 
 
+def recorded_config(run_dir: str | Path) -> tuple[BaselineConfig, str]:
+    """The config and preset a baseline run was started with, from its config.json."""
+    desc = rd.read_config(run_dir)
+    extra = desc.get("extra", {})
+    try:
+        base = extra.get("baseline", {})
+        cfg = BaselineConfig(
+            sac=rd.dataclass_from_dict(sac.SACConfig, desc["sac"]),
+            env=rd.dataclass_from_dict(EnvConfig, desc["env"]),
+            eval_episodes=int(base.get("eval_episodes", BaselineConfig.eval_episodes)),
+            eval_seed=int(base.get("eval_seed", BaselineConfig.eval_seed)))
+    except (KeyError, TypeError, ValueError) as e:
+        raise rd.RunDirError(f"{Path(run_dir) / rd.CONFIG_FILE} is not a baseline run's "
+                             f"config: {e}") from None
+    return cfg, str(extra.get("preset", "cpu"))
+
+
 def parse_args(argv: Sequence[str]) -> tuple[BaselineConfig, dict[str, str]]:
     """Config from ``--preset`` + overrides; ``run_root``/``resume``/``preset`` in extras.
 
-    Resuming without ``--preset`` takes the preset recorded in the run's config.json,
-    so ``--resume=DIR`` alone continues a GPU run as a GPU run.
+    ``--resume=DIR`` starts from the config the run recorded, so it needs no other
+    option; an override given beside it is applied on top, and one that changes what
+    the run computes is refused when training starts (`rd.ConfigMismatchError`).
     """
-    argv = list(argv)
     values, _ = cli.split_argv(argv)
-    preset = values.get("preset")
-    if preset is None and values.get("resume"):
-        preset = rd.read_config(values["resume"]).get("extra", {}).get("preset", "cpu")
-        argv = [f"--preset={preset}", *argv]
-    cfg, extra = cli.parse_config(argv, PRESETS, "cpu", passthrough=_PASSTHROUGH)
-    extra["preset"] = preset or "cpu"
+    if values.get("resume"):
+        recorded, preset = recorded_config(values["resume"])
+        given = values.get("preset", preset)
+        if given != preset:
+            raise cli.ConfigError(f"--preset={given}: {values['resume']} is a {preset!r} run "
+                                  "(leave --preset out to resume it)")
+        cfg, extra = cli.parse_config(argv, {preset: lambda: recorded}, preset,
+                                      passthrough=_PASSTHROUGH)
+    else:
+        preset = values.get("preset", "cpu")
+        cfg, extra = cli.parse_config(argv, PRESETS, "cpu", passthrough=_PASSTHROUGH)
+    extra["preset"] = preset
     return cfg, extra
 
 
@@ -76,6 +99,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     resume = extra.get("resume")
     # Refuse a config the loop cannot run before a run directory exists for it.
     cfg.sac.validate(len(jax.devices()))
+    sac.check_memory(CupPlacementEnv(cfg.env), cfg.sac)
     # The same new directory on every process of a multi-host run (docs/MULTIHOST.md).
     run_path = Path(resume) if resume else dist.shared_run_dir(
         extra.get("run_root", "runs"), f"baseline-{extra['preset']}")

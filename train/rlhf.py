@@ -35,6 +35,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from train import cli, sac
 from train import run_dir as rd
@@ -274,6 +276,12 @@ def preflight(cfg: RLHFConfig) -> None:
         path = getattr(cfg, name)
         if path and not Path(path).exists():
             raise cli.ConfigError(f"--{name}={path}: no such file or directory")
+    if "sac" in cfg.stages:
+        try:
+            cfg.sac.validate(len(jax.devices()))
+        except ValueError as e:
+            raise cli.ConfigError(str(e)) from None
+        sac.check_memory(CupPlacementEnv(cfg.env), cfg.sac)
     if cfg.variant == "finetune" and "sac" in cfg.stages:
         sac.check_source_run(Path(cfg.baseline_run), cfg.sac, CupPlacementEnv(cfg.env))
 
@@ -332,4 +340,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli.run_main(main, "train.rlhf", (rd.RunDirError, FileNotFoundError))
+    cli.run_main(main, "train.rlhf", (rd.RunDirError, FileNotFoundError, sac.TooLargeError))

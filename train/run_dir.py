@@ -25,7 +25,7 @@ import os
 import sys
 import tempfile
 import typing
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "reward_curve.png"
 CHECKPOINT_DIR = "checkpoints"
+CORRUPT_CHECKPOINT_DIR = "checkpoints_unreadable"
 FORMAT_VERSION = 1
 
 
@@ -49,6 +50,14 @@ class CheckpointError(RunDirError):
 
 class ConfigMismatchError(RunDirError):
     """Resuming a run with a config that differs from the one it was started with."""
+
+
+def _first_line(e: BaseException, limit: int = 300) -> str:
+    """An exception's first line, cut to ``limit``: orbax and TensorStore put whole
+    specs and traces into their messages."""
+    text = str(e).strip().splitlines()
+    line = text[0] if text else type(e).__name__
+    return line if len(line) <= limit else line[:limit] + "..."
 
 
 # --------------------------------------------------------------------------------------
@@ -340,16 +349,14 @@ class Checkpoints:
         self.path = Path(run_dir).absolute() / CHECKPOINT_DIR
         if read_only and not self.path.is_dir():
             raise CheckpointError(f"no checkpoints in {run_dir}: {self.path} does not exist")
-        self._mgr = ocp.CheckpointManager(
-            self.path,
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=None if read_only else max_to_keep,
-                save_interval_steps=0 if read_only else 1,
-                enable_async_checkpointing=False,
-                read_only=read_only,
-                create=not read_only,
-            ),
+        self._options = ocp.CheckpointManagerOptions(
+            max_to_keep=None if read_only else max_to_keep,
+            save_interval_steps=0 if read_only else 1,
+            enable_async_checkpointing=False,
+            read_only=read_only,
+            create=not read_only,
         )
+        self._mgr = ocp.CheckpointManager(self.path, options=self._options)
 
     def latest_step(self) -> int | None:
         return self._mgr.latest_step()
@@ -361,8 +368,13 @@ class Checkpoints:
         args = self._ocp.args.Composite(
             **{k: self._ocp.args.StandardSave(v) for k, v in items.items()}
         )
-        self._mgr.save(step, args=args, force=True)
-        self._mgr.wait_until_finished()
+        try:
+            self._mgr.save(step, args=args, force=True)
+            self._mgr.wait_until_finished()
+        except OSError as e:  # a full disk or a file-size limit: the cause, not orbax's trace
+            raise CheckpointError(
+                f"cannot write checkpoint {self.path / str(step)}: {_first_line(e)}; the "
+                "previous checkpoints are intact (free space, then resume)") from e
 
     def restore(self, step: int | None, targets: Mapping[str, Any]) -> dict[str, Any]:
         """Restore ``targets``' items (pytrees giving structure, shapes and shardings)."""
@@ -380,9 +392,48 @@ class Checkpoints:
         except Exception as e:  # orbax/tensorstore raise many types for a bad checkpoint
             raise CheckpointError(
                 f"checkpoint {self.path / str(step)} is corrupt or incompatible: "
-                f"{type(e).__name__}: {e}"
+                f"{type(e).__name__}: {_first_line(e)}"
             ) from e
         return {k: restored[k] for k in targets}
+
+    def restore_newest_intact(
+        self, targets: Mapping[str, Any], log: Callable[[str], None] = print
+    ) -> tuple[int, dict[str, Any]]:
+        """``(step, items)`` of the newest checkpoint that restores.
+
+        Newer unreadable ones are moved to ``checkpoints_unreadable/`` (never deleted:
+        they may be recoverable by hand), each named with its reason through ``log``,
+        so the run's next save of that step does not collide with them.  When none
+        restores, nothing is moved and the error names every one.
+        """
+        failures: list[str] = []
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                items = self.restore(step, targets)
+            except CheckpointError as e:
+                failures.append(str(e))
+                continue
+            newer = sorted(self.all_steps(), reverse=True)[:len(failures)]
+            for bad_step, why in zip(newer, failures, strict=True):
+                aside = self._set_aside(bad_step)
+                log(f"{why}; moved it to {aside} and resumed from step {step}")
+            return step, items
+        if not failures:
+            raise CheckpointError(f"no checkpoint found in {self.path}")
+        raise CheckpointError(f"no checkpoint in {self.path} restores ({len(failures)} tried): "
+                              + "; ".join(failures))
+
+    def _set_aside(self, step: int) -> Path:
+        aside_root = self.path.parent / CORRUPT_CHECKPOINT_DIR
+        aside_root.mkdir(exist_ok=True)
+        dest = aside_root / str(step)
+        n = 1
+        while dest.exists():
+            dest, n = aside_root / f"{step}.{n}", n + 1
+        self._mgr.close()
+        os.replace(self.path / str(step), dest)
+        self._mgr = self._ocp.CheckpointManager(self.path, options=self._options)
+        return dest
 
     def close(self) -> None:
         self._mgr.close()

@@ -30,6 +30,8 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
+import sys
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -408,6 +410,64 @@ def _signature(name: str, args: Any) -> tuple:
     return name, jax.tree.structure(args), tuple(leaf(x) for x in jax.tree.leaves(args))
 
 
+class TooLargeError(ValueError):
+    """A config whose arrays cannot fit the devices' memory (refused before compiling)."""
+
+
+def _available_bytes(device: Any) -> int | None:
+    """Memory one device may allocate: its allocator's limit (GPU), else the host's
+    available memory (CPU devices share it)."""
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # some backends do not implement memory_stats
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
+
+
+def estimate_memory(env: Any, config: SACConfig) -> dict[str, int]:
+    """A lower bound, in bytes, on what a run holds at once: the replay buffer, the
+    env batch (twice: a step's input and output) and the evaluation batch.  Networks,
+    optimiser state and XLA's temporaries come on top."""
+    obs, act = int(env.observation_size), int(env.action_size)
+    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(
+        jax.eval_shape(env.reset, jax.random.PRNGKey(0))))
+    rows = config.max_replay_size // max(config.num_envs, 1)
+    out = {"replay": rows * config.num_envs * (2 * obs + act + 4) * 4,
+           "env_states": 2 * config.num_envs * per_env,
+           "eval_states": config.eval_episodes * per_env}
+    out["total"] = sum(out.values())
+    return out
+
+
+def check_memory(env: Any, config: SACConfig, devices: Any = None) -> None:
+    """Refuse (`TooLargeError`, with the estimate) a run whose arrays alone exceed the
+    memory there is: otherwise it compiles for minutes and dies in an allocator."""
+    devices = list(jax.devices() if devices is None else devices)
+    est = estimate_memory(env, config)
+    on_host = devices[0].platform == "cpu"
+    need = est["total"] if on_host else est["total"] / len(devices)
+    have = _available_bytes(devices[0])
+    if have is not None and need > have:
+        gib = 2.0**30
+        where = "the host" if on_host else f"each of {len(devices)} {devices[0].device_kind}"
+        raise TooLargeError(
+            f"this run needs at least {need / gib:.1f} GiB (replay {est['replay'] / gib:.1f}, "
+            f"env states {est['env_states'] / gib:.1f}, eval {est['eval_states'] / gib:.1f}) "
+            f"where {where} has {have / gib:.1f} GiB free: lower num_envs, max_replay_size "
+            "or eval_episodes")
+
+
 def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     """Build the jitted init/epoch/eval functions of SAC on ``env``.
 
@@ -420,6 +480,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         config, episode_length=ev.resolve_episode_length(env, config.episode_length)
     )
     config.validate(len(devices))
+    check_memory(env, config, devices)
     obs_size, act_size = env.observation_size, env.action_size
     if not isinstance(obs_size, int):
         raise NotImplementedError("SAC here needs a flat observation vector")
@@ -666,7 +727,15 @@ def _checkpoint_items(state: RunState, with_replay: bool) -> dict[str, Any]:
 
 
 def _restore_state(ckpts: rd.Checkpoints, state: RunState, with_replay: bool) -> RunState:
-    restored = ckpts.restore(None, _checkpoint_items(state, with_replay))
+    """The run's newest intact checkpoint.  An unreadable newer one is set aside and
+    named (single process only: processes sharing a run directory must not each move
+    files, so there a bad checkpoint is an error naming it)."""
+    items = _checkpoint_items(state, with_replay)
+    if jax.process_count() == 1:
+        _, restored = ckpts.restore_newest_intact(
+            items, log=lambda m: print(f"[sac] {m}", file=sys.stderr, flush=True))
+    else:
+        restored = ckpts.restore(None, items)
     out = state.replace(training=_fill_nonempty(state.training, restored["train"]["training"]),
                         key=restored["train"]["key"])
     if with_replay:
@@ -914,6 +983,7 @@ def train(
         if resume:
             assert ckpts is not None and run_path is not None
             state = _restore_state(ckpts, state, cfg.checkpoint_replay)
+            last_ckpt = ckpts.latest_step()
             steps = int(state.training.env_steps)
             history = rd.truncate_metrics(run_path, steps) if primary else [
                 r for r in rd.read_metrics(run_path) if r.get("step", 0) <= steps]
