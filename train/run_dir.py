@@ -79,16 +79,30 @@ def _jsonable(x: Any) -> Any:
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON via a temp file + rename, so a kill never leaves half a file."""
+    """Write JSON via a temp file + rename, so a kill never leaves half a file; a failed
+    write (full disk) leaves the old file and no temp file, and names the cause."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(_jsonable(obj), f, indent=2, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_jsonable(obj), f, indent=2, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise RunDirError(f"cannot write {path}: {e.strerror or e}; it is unchanged") from e
+
+
+def remove_stale_temps(run_dir: str | Path) -> list[Path]:
+    """Delete the temp files a kill -9 left mid-write (``.<name>.*tmp*``, never read:
+    the file they were to replace is intact).  Called when a run resumes."""
+    stale = [p for p in Path(run_dir).glob(".*tmp*") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 # --------------------------------------------------------------------------------------
@@ -260,11 +274,23 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
 
 
 def append_metrics(run_dir: str | Path, record: Mapping[str, Any]) -> None:
-    """Append one record and fsync, so a killed run keeps every finished epoch."""
-    with open(Path(run_dir) / METRICS_FILE, "a") as f:
-        f.write(json.dumps(_jsonable(record), sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """Append one record and fsync, so a killed run keeps every finished epoch.  A
+    failed append (full disk) is cut back off, so no half record stays behind."""
+    path = Path(run_dir) / METRICS_FILE
+    data = (json.dumps(_jsonable(record), sort_keys=True) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    start = os.lseek(fd, 0, os.SEEK_END)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    except OSError as e:
+        os.ftruncate(fd, start)
+        raise RunDirError(f"cannot append to {path}: {e.strerror or e}; its earlier "
+                          "records are intact") from e
+    finally:
+        os.close(fd)
 
 
 def truncate_metrics(run_dir: str | Path, max_step: int) -> list[dict[str, Any]]:
@@ -275,12 +301,16 @@ def truncate_metrics(run_dir: str | Path, max_step: int) -> list[dict[str, Any]]
     kept = [r for r in read_metrics(run_dir) if r.get("step", 0) <= max_step]
     path = Path(run_dir) / METRICS_FILE
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        for r in kept:
-            f.write(json.dumps(r, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            for r in kept:
+                f.write(json.dumps(r, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise RunDirError(f"cannot rewrite {path}: {e.strerror or e}; it is unchanged") from e
     return kept
 
 
@@ -325,9 +355,14 @@ def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Pa
     fig.tight_layout()
     out = Path(run_dir) / CURVE_FILE
     tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.replace(tmp, out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RunDirError(f"cannot write {out}: {e.strerror or e}") from e
+    finally:
+        plt.close(fig)
     return out
 
 

@@ -949,6 +949,8 @@ def train(
     if run_path is not None:
         if resume:
             rd.check_resume_config(run_path, description, _RESUME_KEYS)
+            if primary:
+                rd.remove_stale_temps(run_path)
         elif dist.any_process((run_path / rd.CONFIG_FILE).exists()):  # before anyone writes
             raise rd.RunDirError(f"{run_path} already holds a run; resume it or pick a new dir")
         elif primary:
