@@ -115,8 +115,11 @@ def humanness(ds: Any, n_rated: int, seed: int) -> dict[str, Any]:
         "mean": float(values.mean()),
         "sd": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
         "n": len(values),
-        "score_mean": float(scores.total.mean()),
-        "score_terms": {k: float(v.mean()) for k, v in scores.terms.items()},
+        # The rated episodes' own score (what the ratings were drawn from), and the
+        # mean over every assessed episode beside it: two different numbers.
+        "score_mean": float(scores.total[:n_rated].mean()),
+        "score_mean_all": float(scores.total.mean()),
+        "score_terms": {k: float(v[:n_rated].mean()) for k, v in scores.terms.items()},
     }
 
 

@@ -295,7 +295,8 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     base = results["baseline"]
     b20 = base["trials"]["successes"], base["trials"]["n"]
     bN = _count(base)
-    header = ["policy", "paper (20 trials)", f"{b20[1]} trials", f"{bN[1]} episodes (95% CI)",
+    header = ["policy", "paper (20 trials)", f"first {b20[1]} of the {bN[1]} episodes",
+              f"{bN[1]} episodes (95% CI)",
               f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}"]
     rows, stats = [], {}
     for name, res in results.items():
@@ -325,17 +326,22 @@ def _count(res: dict[str, Any]) -> tuple[int, int]:
 
 
 def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
-    # The paper rated one RLHF policy; its number stands beside both of ours.
+    # The paper rated one RLHF policy (people, 1-5); its number stands beside both of
+    # ours, marked, and every rating of ours is a simulated rater's.
     paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
         "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
     base = results["baseline"]["humanness"]["ratings"]
-    header = ["policy", "paper mean (sd)", "simulated raters mean (sd), n",
-              "Student t vs baseline", "Welch t vs baseline", "rater score"]
+    header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
+              "Student t vs baseline", "Welch t vs baseline",
+              "simulated raters' score, rated episodes"]
     rows, stats = [], {}
     for name, res in results.items():
         h = res["humanness"]
         p = paper.get(name)
-        cells = [POLICY_LABELS.get(name, name), f"{p[0]:.2f} ({p[1]:.2f})" if p else "-",
+        paper_cell = f"{p[0]:.2f} ({p[1]:.2f})" if p else "-"
+        if name in ("rlhf_small", "rlhf_large"):
+            paper_cell += " (its one RLHF policy)"
+        cells = [POLICY_LABELS.get(name, name), paper_cell,
                  f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
         if name == "baseline" or h["n"] < 2 or len(base) < 2:
             cells += ["-", "-"]
@@ -456,8 +462,10 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
         ("h1", "Reproducing 'RLHF for a Stretch RE1 cup task' in JAX"),
         ("p", f"Preset `{preset}`; trained on {where}; wall-clock {wall_s / 60:.1f} min "
               f"for the whole study{n_calls}; this report written on {vers['device']} "
-              f"({vers['backend']}). People are modelled by the simulated rater pool of "
-              "docs/RATERS.md."),
+              f"({vers['backend']}). Every humanness rating here is simulated: people are "
+              "modelled by the simulated rater pool of docs/RATERS.md. The paper's 20 "
+              "trials are, here, the first 20 of each policy's evaluation episodes; the "
+              "paper rated one RLHF policy, so its rating stands beside both of ours."),
         ("h2", "Table I: task success"),
         ("table", (t1h, t1r)),
         ("h2", "Table II: humanness (1-5)"),

@@ -59,7 +59,7 @@ def test_report_has_the_tables_and_figures(study):
     for heading in ("Table I: task success", "Table II: humanness", "held-out accuracy",
                     "How each policy moved the cup", "Versions"):
         assert heading in md
-    assert "85%" in md and "1.21 (0.41)" in md  # the paper's numbers stand beside ours
+    _check_tables_against_results(md, json.loads((root / "results.json").read_text()))
     html = (root / "report.html").read_text()
     assert "<table>" in html and "<img" in html and "<video" in html
     for name in ("baseline", "rlhf_small", "rlhf_large", "ours", "scripted"):
@@ -74,6 +74,51 @@ def test_report_has_the_tables_and_figures(study):
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
+
+
+def _md_table(md: str, heading: str) -> list[dict[str, str]]:
+    """The rows (as header -> cell) of the first table after ``heading``."""
+    lines = md[md.index(heading):].splitlines()
+    rows = [ln for ln in lines[1:] if ln.startswith("|")]
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("|"))
+    rows = []
+    for ln in lines[start:]:
+        if not ln.startswith("|"):
+            break
+        rows.append([c.strip() for c in ln.strip("|").split("|")])
+    header, body = rows[0], rows[2:]
+    return [dict(zip(header, r, strict=True)) for r in body]
+
+
+def _check_tables_against_results(md: str, saved: dict) -> None:
+    """Every cell of Tables I and II is the results file's number, and the paper's
+    numbers stand on exactly the rows the paper reported."""
+    res = saved["results"]
+    label = {paper.POLICY_LABELS[k]: k for k in res}
+    t1 = _md_table(md, "Table I: task success")
+    assert {label[r["policy"]] for r in t1} == set(res)
+    for row in t1:
+        name = label[row["policy"]]
+        s, t = res[name]["success"], res[name]["trials"]
+        lo, hi = s["success_ci95"]
+        n = s["n_episodes"]
+        assert row[f"{n} episodes (95% CI)"] == f"{s['success_rate']:.1%} ({lo:.1%}-{hi:.1%})"
+        assert row[f"first {t['n']} of the {n} episodes"].startswith(
+            f"{t['successes']}/{t['n']} = ")
+        want = {"baseline": "85%", "rlhf_small": "30%", "rlhf_large": "25%"}.get(name, "-")
+        assert row["paper (20 trials)"] == want, (name, row)
+    t2 = _md_table(md, "Table II: humanness")
+    for row in t2:
+        name = label[row["policy"]]
+        h = res[name]["humanness"]
+        assert row["simulated raters: mean (sd), n"] == f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"
+        assert row["simulated raters' score, rated episodes"] == f"{h['score_mean']:.2f}"
+        want = {"baseline": "1.21 (0.41)", "rlhf_small": "2.96 (0.86) (its one RLHF policy)",
+                "rlhf_large": "2.96 (0.86) (its one RLHF policy)"}.get(name, "-")
+        assert row["paper, people: mean (sd)"] == want, (name, row)
+        if name != "baseline":
+            st = saved["stats"]["table_two"][name]
+            assert row["Student t vs baseline"].startswith(f"t = {st['student_t']:.2f}, p ")
 
 
 def test_stages_wrote_their_outputs(study):
