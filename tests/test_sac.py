@@ -412,6 +412,16 @@ def test_load_policy_errors_name_the_path(tiny_run, tmp_path):
             f.write_bytes(b"\x00garbage")
     with pytest.raises(rd.CheckpointError, match=str(corrupt / "checkpoints" / "1024")):
         sac.load_policy(corrupt)
+    # A config.json whose networks are not the saved ones: said so, without orbax's
+    # advice to pad or truncate arrays (which would load garbage).
+    edited = tmp_path / "edited"
+    shutil.copytree(run, edited)
+    desc = json.loads((edited / "config.json").read_text())
+    desc["sac"]["hidden_sizes"] = [w * 2 for w in desc["sac"]["hidden_sizes"]]
+    (edited / "config.json").write_text(json.dumps(desc))
+    with pytest.raises(rd.CheckpointError, match="not the ones that were saved") as e:
+        sac.load_policy(edited)
+    assert "strict" not in str(e.value)
 
 
 def _garble(step_dir: Path) -> None:

@@ -22,6 +22,7 @@ import importlib
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import typing
@@ -425,6 +426,14 @@ class Checkpoints:
         try:
             restored = self._mgr.restore(step, args=args)
         except Exception as e:  # orbax/tensorstore raise many types for a bad checkpoint
+            shapes = re.search(r"Requested shape: (\([^)]*\)) is not compatible with the "
+                               r"stored shape: (\([^)]*\))", str(e))
+            if shapes:  # the networks asked for are not the ones saved; orbax's padding
+                # option would load garbage, so it is not suggested
+                raise CheckpointError(
+                    f"checkpoint {self.path / str(step)} holds arrays of shape "
+                    f"{shapes.group(2)} where the run's config asks for {shapes.group(1)}: "
+                    f"the networks in {CONFIG_FILE} are not the ones that were saved") from e
             raise CheckpointError(
                 f"checkpoint {self.path / str(step)} is corrupt or incompatible: "
                 f"{type(e).__name__}: {_first_line(e)}"
