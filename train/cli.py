@@ -138,20 +138,52 @@ def to_dict(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
+def compile_cache_dir() -> str | None:
+    """Where compiled XLA programs are kept between runs (None: off).
+
+    JAX_COMPILATION_CACHE_DIR wins; STRETCH_COMPILE_CACHE=0 turns it off; otherwise
+    ``$XDG_CACHE_HOME/stretch_rlhf/jax`` (default ``~/.cache/...``).  Safe to delete at
+    any time: a missing entry is compiled again.
+    """
+    import os
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    if os.environ.get("STRETCH_COMPILE_CACHE", "1") == "0":
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "stretch_rlhf", "jax")
+
+
+def enable_compile_cache() -> str | None:
+    """Turn JAX's persistent compilation cache on (see `compile_cache_dir`): a second
+    run of the same config skips XLA compilation, most of a short run's start."""
+    import jax
+
+    path = compile_cache_dir()
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
+
 def run_main(main: Callable[[], Any], prog: str,
              user_errors: tuple[type[BaseException], ...] = ()) -> None:
     """Run an entry point: a user's mistake ends in one line naming it, exit status 2.
 
     ``user_errors`` (besides ConfigError) are the exceptions that mean bad input, not a
     bug; their message is the whole story.  STRETCH_DEBUG=1 shows the traceback too.
+    Every entry point runs with the compilation cache on (`enable_compile_cache`).
     """
     import os
     import sys
 
+    enable_compile_cache()
     try:
-        main()
+        status = main()
     except (ConfigError, *user_errors) as e:
         if os.environ.get("STRETCH_DEBUG") == "1":
             raise
         print(f"{prog}: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    if isinstance(status, int) and not isinstance(status, bool):  # an exit status
+        raise SystemExit(status)

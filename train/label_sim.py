@@ -150,4 +150,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from train import cli as _cli
+
+    _cli.run_main(main, "train.label_sim", (FileNotFoundError,))

@@ -1058,4 +1058,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from train import cli as _cli
+
+    _cli.run_main(main, "train.reward_train", (FileNotFoundError,))

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call: env throughput sweep (hand vs learned reward), the scripted
 # controller over 1000 episodes, then the GPU baseline under a wall-clock cap.
-# usage (on the device): bash bench/gpu_session1.sh  ($OUT receives the results)
+# usage (on the device): bash bench/gpu_baseline.sh  ($OUT receives the results)
 set -u
 pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
