@@ -44,7 +44,7 @@ video: $(VENV)/.installed
 	$(PY) -m mjx_stretch.video --out=$(RUN)/videos/scripted.mp4 $(ARGS)
 
 train-baseline: $(VENV)/.installed
-	$(PY) -m train.baseline --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+	$(PY) -m study.baseline --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
 
 # The paper's two dataset sizes: 100 trajectories / 50 pairs (100 preferences) and
 # 1000 trajectories / 500 pairs (1000 preferences).
@@ -60,16 +60,16 @@ videos: $(VENV)/.installed
 	$(PY) -m train.videos --preset=$(PRESET) --dataset=datasets/pref50 $(ARGS)
 
 label: $(VENV)/.installed
-	$(PY) -m train.label_server $(ARGS)
+	$(PY) -m train.labelling $(ARGS)
 
 train-rlhf: $(VENV)/.installed
-	$(PY) -m train.rlhf --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+	$(PY) -m study.rlhf --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
 
 evaluate: $(VENV)/.installed
 	$(PY) -m eval.evaluate $(ARGS)
 
 paper: $(VENV)/.installed
-	$(PY) -m eval.paper --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
+	$(PY) -m study.paper --preset=$(PRESET) --run_root=$(RUN) $(ARGS)
 
 bench: $(VENV)/.installed
 	$(PY) -m bench.env_throughput $(ARGS)

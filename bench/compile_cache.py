@@ -3,7 +3,7 @@
     python -m bench.compile_cache [--preset=cpu] [--args="--sac.num_timesteps=4096"]
         [--out=results.json]
 
-Runs ``python -m train.baseline`` twice in fresh processes on one new, empty cache
+Runs ``python -m study.baseline`` twice in fresh processes on one new, empty cache
 directory: the first run fills it (cold), the second finds every program (warm).
 Reported per run, from the run's own metrics.jsonl: the compile time the loop
 measured, the time to the first evaluation (the step-0 record), the whole process's
@@ -25,12 +25,12 @@ from pathlib import Path
 def _run(cache: Path, run_root: Path, preset: str, args: list[str]) -> dict:
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "train.baseline", f"--preset={preset}",
+    out = subprocess.run([sys.executable, "-m", "study.baseline", f"--preset={preset}",
                           f"--run_root={run_root}", *args], env=env, capture_output=True,
                          text=True)
     wall = time.perf_counter() - t0
     if out.returncode:
-        raise SystemExit(f"train.baseline failed ({out.returncode}):\n{out.stderr[-3000:]}")
+        raise SystemExit(f"study.baseline failed ({out.returncode}):\n{out.stderr[-3000:]}")
     (run,) = [p for p in run_root.iterdir() if p.is_dir()]
     first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
     last = json.loads((run / "eval.json").read_text())
@@ -53,7 +53,7 @@ def main(argv: list[str]) -> None:
     import jax
 
     device = jax.devices()[0].device_kind
-    print(f"device: {device}; train.baseline --preset={preset} {' '.join(args)}")
+    print(f"device: {device}; study.baseline --preset={preset} {' '.join(args)}")
     print("| cache | compile s | first evaluation s | process s | cache MB |")
     print("|---|---|---|---|---|")
     for name, r in rows.items():

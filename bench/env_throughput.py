@@ -74,7 +74,7 @@ def scripted_success(config: EnvConfig, n: int, seed: int = 0) -> dict:
     ctl = ScriptedController(env)
     traj = make_rollout_fn(env, lambda s, k: ctl.act(s), n)(jax.random.PRNGKey(seed))
     success = np.asarray(traj["metrics/success"][:, -1])
-    from eval.stats import wilson_interval
+    from common.stats import wilson_interval
 
     k, p = int(success.sum()), float(success.mean())
     return {"episodes": n, "successes": k, "success_rate": p,
@@ -84,7 +84,7 @@ def scripted_success(config: EnvConfig, n: int, seed: int = 0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from train.cli import override, split_argv
+    from common.cli import override, split_argv
 
     values, rest = split_argv(sys.argv[1:] if argv is None else argv)
     if rest:

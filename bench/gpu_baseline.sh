@@ -8,7 +8,7 @@ export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=$
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python -m bench.env_throughput --batches=1024,4096,16384 --steps=100 --rewards=hand,learned \
   --scripted_episodes=1000 --out=$OUT/env_bench.json 2>&1 | grep -v -i warp
-timeout ${BASELINE_S:-330} python -m train.baseline --preset=gpu --run_root=/tmp/runs \
+timeout ${BASELINE_S:-330} python -m study.baseline --preset=gpu --run_root=/tmp/runs \
   --sac.checkpoint_replay=false ${BASELINE_ARGS:-} 2>&1 | grep -v -i warp | tail -60
 run=$(ls -d /tmp/runs/baseline-* | head -1)
 cp $run/metrics.jsonl $run/config.json $OUT/ 2>/dev/null

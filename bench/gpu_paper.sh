@@ -10,7 +10,7 @@
 # trained (leave --policies out of PAPER_ARGS; the script works it out). Then, on a CPU
 # machine, for strips, videos and the report:
 #   mkdir -p R && for f in .paper_state/*.tgz; do tar xzf $f -C R; done
-#   python -m eval.paper --preset=gpu --run_root=R --render_only=true
+#   python -m study.paper --preset=gpu --run_root=R --render_only=true
 set -u
 pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
@@ -21,8 +21,8 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
   # Keep what was assessed; redo the rest. Trajectory arrays do not travel, and ours
   # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
-  finished() { [ -f "/tmp/runs/paper/assess/$1.json" ]; }
-  finished ours || rm -f /tmp/runs/paper/assess/rlhf_large.json
+  finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
+  finished ours || rm -rf /tmp/runs/paper/assess/rlhf_large
   for p in baseline rlhf_large ours rlhf_small; do
     if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
   done
@@ -30,7 +30,7 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   policies="--policies=${policies#,}"
 fi
 start=$(date +%s)
-timeout ${PAPER_S:-540} python -m eval.paper --preset=gpu --run_root=/tmp/runs --render=false \
+timeout ${PAPER_S:-540} python -m study.paper --preset=gpu --run_root=/tmp/runs --render=false \
   $policies ${PAPER_ARGS:-} 2>&1 | grep -v -i warp | grep -v "^\[rlhf\]   epoch" | tail -70
 echo "paper wall: $(( $(date +%s) - start )) s"
 cd /tmp/runs || exit 1

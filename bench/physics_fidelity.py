@@ -124,7 +124,7 @@ def _table(title: str, rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from train.cli import split_argv
+    from common.cli import split_argv
 
     values, rest = split_argv(sys.argv[1:] if argv is None else argv)
     if rest:

@@ -33,7 +33,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from train.cli import ConfigError, parse_config
+from common.cli import ConfigError, parse_config
 from train.reward_train import (
     RewardTrainConfig,
     evaluate_preferences,

@@ -34,7 +34,8 @@ from brax.training import acting
 from brax.training.agents.sac import networks as sac_networks
 
 from bench import sac_throughput
-from train import cli, sac
+from common import cli
+from train import sac
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,7 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train import cli, sac
+from common import cli
+from train import sac
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from common.stats import wilson_interval
 from eval.behaviour import episode_measures, summarise_measures
-from eval.stats import wilson_interval
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from common import io
 from mjx_stretch import GL_DISABLED
 from mjx_stretch.env import EnvConfig, load_mj_model
 
@@ -97,9 +98,4 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path
     import mediapy
 
     _ensure_ffmpeg()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    mediapy.write_video(tmp, frames, fps=fps)
-    os.replace(tmp, path)
-    return path
+    return io.atomic_write(path, lambda tmp: mediapy.write_video(tmp, frames, fps=fps))

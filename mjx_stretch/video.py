@@ -18,7 +18,7 @@ from mjx_stretch.scripted import ScriptedController
 
 
 def main(argv: list[str] | None = None) -> Path:
-    from train.cli import override, split_argv
+    from common.cli import override, split_argv
 
     values, rest = split_argv(sys.argv[1:] if argv is None else argv)
     if rest:

@@ -10,8 +10,9 @@ from __future__ import annotations
 import dataclasses
 import sys
 
-from train import cli, sac
+from common import cli
 from train import run_dir as rd
+from train import sac
 from train.toy_envs import PointMassEnv
 
 

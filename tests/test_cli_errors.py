@@ -18,15 +18,15 @@ def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("args, named", [
     (("eval.evaluate", "--run_dir=nowhere", "--n_episodes=0"), "--n_episodes must be positive"),
-    (("train.rlhf", "--variant=finetune", "--baseline_run=nowhere", "--run_dir=r"),
+    (("study.rlhf", "--variant=finetune", "--baseline_run=nowhere", "--run_dir=r"),
      "nowhere"),
-    (("train.rlhf", "--dataset=no/such/dataset", "--run_dir=r"), "--dataset=no/such/dataset"),
-    (("train.baseline", "--sac.learning_rate=-1", "--run_root=r"), "learning_rate"),
-    (("train.baseline", "--sac.num_envs=1073741824", "--sac.max_replay_size=2147483648",
+    (("study.rlhf", "--dataset=no/such/dataset", "--run_dir=r"), "--dataset=no/such/dataset"),
+    (("study.baseline", "--sac.learning_rate=-1", "--run_root=r"), "learning_rate"),
+    (("study.baseline", "--sac.num_envs=1073741824", "--sac.max_replay_size=2147483648",
       "--sac.batch_size=1024", "--run_root=r"), "GiB free"),
-    (("train.rlhf", "--sac.num_envs=1073741824", "--sac.max_replay_size=2147483648",
+    (("study.rlhf", "--sac.num_envs=1073741824", "--sac.max_replay_size=2147483648",
       "--sac.batch_size=1024", "--run_dir=r"), "GiB free"),
-    (("train.baseline", "--resume=r/none"), "r/none does not exist"),
+    (("study.baseline", "--resume=r/none"), "r/none does not exist"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, named):
     out = _cli(*args, cwd=tmp_path)

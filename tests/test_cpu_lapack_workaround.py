@@ -12,7 +12,7 @@ from mjx_stretch import CPU_SCHEDULER_FLAG, cpu_lapack_workaround
 _ROLLOUT = """
 import jax, mjx_stretch
 from mjx_stretch.env import CupPlacementEnv
-from eval import evaluate as ev
+from mjx_stretch import rollout as ev
 env = CupPlacementEnv()
 act = lambda p, obs, rng, det=False: jax.random.uniform(rng, (obs.shape[0], env.action_size),
                                                         minval=-1, maxval=1)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common import net
 from train import distributed as dist
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,8 +65,8 @@ def test_values_from_arguments_then_env_vars():
     assert dist.resolve(environ=env) == dist.ProcessGroup("10.0.0.1:1234", 4, 3)
     assert dist.resolve("[::1]:99", 2, 1, environ=env) == dist.ProcessGroup("[::1]:99", 2, 1)
     assert dist.parse_address("[::1]:99") == ("::1", 99)
-    assert dist.is_loopback("127.0.0.1") and dist.is_loopback("localhost")
-    assert not dist.is_loopback("10.0.0.1")
+    assert net.is_loopback("127.0.0.1") and net.is_loopback("localhost")
+    assert not net.is_loopback("10.0.0.1")
 
 
 @pytest.mark.parametrize("kwargs, env, message", [
@@ -119,7 +120,7 @@ def test_unreachable_coordinator_is_named():
 
 
 def test_launcher_usage_errors(capsys):
-    assert dist.main(["train.baseline"]) == 2  # no "--"
+    assert dist.main(["study.baseline"]) == 2  # no "--"
     assert dist.main(["--bogus=1", "--", "x"]) == 2
     assert "unknown option(s) --bogus" in capsys.readouterr().err
     assert dist.main(["--spawn=2", "--"]) == 2

@@ -9,11 +9,11 @@ import pytest
 from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 
+from common.cli import ConfigError, override
 from mjx_stretch.env import OBS_FIELDS, OBS_SIZE, CupPlacementEnv, EnvConfig
 from mjx_stretch.rewards import HandCodedReward, HandCodedRewardConfig, RewardContext
 from mjx_stretch.rollout import make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
-from train.cli import ConfigError, override
 
 BATCH = 8
 

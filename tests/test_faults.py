@@ -3,7 +3,7 @@ full disk at a checkpoint.  What must hold: every acknowledged epoch record surv
 none is written twice, a resumed run ends bit-identical to an uninterrupted one, and
 every fault ends in one line naming it (exit 2, no traceback).
 
-The run is tests/fault_driver.py (the toy env through `train.cli.run_main`, as every
+The run is tests/fault_driver.py (the toy env through `common.cli.run_main`, as every
 CLI runs); it prints ``ack <step>`` once an epoch's record is on disk.
 """
 

@@ -2,7 +2,7 @@
 
 Debian's chromium (``/usr/bin/chromium``, installed by tests/browser_deps.sh) driven by
 playwright's sync API; ``playwright install`` is never needed. The server is a real
-``python -m train.label_server`` process, so a SIGKILL is a real crash.
+``python -m train.labelling`` process, so a SIGKILL is a real crash.
 
 The test skips, saying why, only where chromium or playwright is missing and cannot be
 installed; with ``CI`` set (or ``LABEL_BROWSER_REQUIRED=1``) a missing browser fails.
@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 
 from tests.test_label_server import _start_process, make_fake_dataset
-from train import label_server as S
 from train import labels as L
+from train.labelling import server as S
 
 LAUNCH_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -1,8 +1,8 @@
-"""API-level tests of the labelling server (train/label_server.py), stdlib HTTP only.
+"""API-level tests of the labelling server (train/labelling/server.py), stdlib HTTP only.
 
 Servers run in a thread on an ephemeral port over a tiny fake dataset (a manifest,
 pairs.json and a few small mp4s made here), except the crash test, which SIGKILLs a
-real ``python -m train.label_server`` process. The browser test reuses
+real ``python -m train.labelling`` process. The browser test reuses
 :func:`make_fake_dataset`.
 """
 
@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from train import label_server as S
+from common import io
 from train import labels as L
+from train.labelling import server as S
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -232,7 +233,7 @@ def test_label_written_and_resumed_after_restart(dataset: Path, store: Path) -> 
     for r in recs:
         assert (r.left, r.right) == S.sides("human:alice", pairs[r.pair_id])
         assert r.labeller == "human:alice" and r.source == "human"
-        assert r.shown_at is not None and L.parse_time(r.shown_at) <= L.parse_time(r.answered_at)
+        assert r.shown_at is not None and io.parse_time(r.shown_at) <= io.parse_time(r.answered_at)
     # a new server over the same files resumes at the next unanswered pair
     with running(dataset, store) as base:
         nxt = next_item(base, "alice")
@@ -316,7 +317,7 @@ def test_paths_outside_the_dataset_are_refused(dataset: Path, tmp_path: Path) ->
             status, body, _ = raw_get(base, path)
             assert status == 403, (path, status)
             assert b"SECRET" not in body and b"format_version" not in body
-        for path in ("/../../etc/passwd", "/static/../label_server.py", "/etc/passwd",
+        for path in ("/../../etc/passwd", "/static/../server.py", "/etc/passwd",
                      "//etc/passwd", "/static/app.js/../../../pairs.json", "/manifest.json"):
             status, body, _ = raw_get(base, path)
             assert status == 404, (path, status)
@@ -472,7 +473,7 @@ def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path
     ids = pair_ids(ds)
     # a simulated rater's file sits beside the people's: export must take only people
     sim = L.PreferenceLabel(pair_id=ids[0], left="t00000", right="t00001", label="left",
-                            labeller="sim:r00", source="sim", answered_at=L.now_iso())
+                            labeller="sim:r00", source="sim", answered_at=io.iso_ms())
     L.append_records(ds / "labels" / "sim_r00.jsonl", [sim])
     with running(ds, None) as base:  # default store: the dataset itself
         for who in ("gina", "hal"):
@@ -506,9 +507,9 @@ def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path
 
 def _start_process(dataset: Path, port: int = 0, extra: Sequence[str] = ()
                    ) -> tuple[subprocess.Popen[str], str]:
-    """Start ``python -m train.label_server`` and return it with the URL it printed."""
+    """Start ``python -m train.labelling`` and return it with the URL it printed."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "train.label_server", f"--dataset={dataset}", f"--port={port}",
+        [sys.executable, "-m", "train.labelling", f"--dataset={dataset}", f"--port={port}",
          *extra],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert proc.stdout is not None

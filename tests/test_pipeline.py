@@ -14,8 +14,8 @@ import shutil
 
 import pytest
 
-from eval import paper
-from train import cli, rlhf
+from common import cli
+from study import paper, rlhf
 
 TOY = [
     "--env.episode_length=80", "--small_pairs=6", "--large_pairs=10", "--eval_episodes=16",
@@ -127,7 +127,7 @@ def test_stages_wrote_their_outputs(study):
         assert (root / run / "dataset" / "manifest.json").exists()
         assert any((root / run / "dataset" / "labels").glob("sim_*.jsonl"))
         assert (root / run / "reward_model" / "accuracy.png").exists()
-        assert (root / run / "sac" / "DONE").exists()
+        assert (root / run / "sac" / "DONE.json").exists()
     # Fine-tuning starts from the baseline's policy, recorded in its run config.
     cfg = json.loads((root / "ours" / "sac" / "config.json").read_text())
     assert cfg["extra"]["init_from"].endswith("baseline")
@@ -137,10 +137,10 @@ def test_rerun_continues_without_retraining(study, tmp_path):
     # On a copy: the other tests read the study as its two calls left it.
     root = tmp_path / "paper"
     shutil.copytree(study[0], root)
-    mtime = (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime
+    mtime = (root / "rlhf_large" / "sac" / "DONE.json").stat().st_mtime
     results = paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--render=false",
                           *TOY])
-    assert (root / "rlhf_large" / "sac" / "DONE").stat().st_mtime == mtime
+    assert (root / "rlhf_large" / "sac" / "DONE.json").stat().st_mtime == mtime
     assert set(results) == {"baseline", "rlhf_small", "rlhf_large", "ours", "scripted"}
 
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from common import io
 from models.reward_model import (
     LearnedReward,
     RewardModelConfig,
@@ -26,7 +27,7 @@ from models.reward_model import (
     trajectory_step_scores,
     with_blend,
 )
-from train.labels import PreferenceLabel, now_iso
+from train.labels import PreferenceLabel
 from train.reward_train import (
     RewardTrainConfig,
     load_reward_model,
@@ -169,7 +170,7 @@ def test_mean_aggregation_is_horizon_invariant() -> None:
 
 def _label(pair: int, left: str, right: str, label: str) -> PreferenceLabel:
     return PreferenceLabel(pair_id=f"p{pair:05d}", left=left, right=right, label=label,
-                           labeller="sim:r00", source="sim", answered_at=now_iso())
+                           labeller="sim:r00", source="sim", answered_at=io.iso_ms())
 
 
 def test_ties_dropped_by_default_included_as_half_by_option(data) -> None:

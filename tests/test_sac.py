@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval import evaluate as ev
+from common import io
+from mjx_stretch import rollout as ev
 from train import run_dir as rd
 from train import sac
 from train.toy_envs import PointMassConfig, PointMassEnv
@@ -496,7 +497,7 @@ def test_progress_line_format():
 
 def test_baseline_config_parsing():
     pytest.importorskip("mjx_stretch.env")
-    from train import baseline
+    from study import baseline
 
     cfg, extra = baseline.parse_args(
         ["--preset=gpu", "--sac.batch_size=512", "--env.episode_length=50", "--run_root=r"]
@@ -510,17 +511,17 @@ def test_resume_needs_only_the_run_dir(tmp_path):
     """--resume=DIR rebuilds the run's own config (overrides, preset and all); a changed
     preset is refused naming it, and an unchanged override beside it is fine."""
     pytest.importorskip("mjx_stretch.env")
+    from common import cli as cli_mod
     from mjx_stretch.env import CupPlacementEnv
-    from train import baseline
-    from train import cli as cli_mod
+    from study import baseline
 
     started, _ = baseline.parse_args(["--preset=gpu", "--sac.batch_size=384",
                                       "--env.episode_length=60", "--eval_episodes=77"])
     desc = sac._run_description(
         CupPlacementEnv(started.env), started.sac,
-        {"command": "train.baseline", "preset": "gpu",
+        {"command": "study.baseline", "preset": "gpu",
          "baseline": {"eval_episodes": 77, "eval_seed": started.eval_seed}})
-    rd.write_json_atomic(tmp_path / rd.CONFIG_FILE, desc)
+    io.write_json(tmp_path / rd.CONFIG_FILE, desc)
     cfg, extra = baseline.parse_args([f"--resume={tmp_path}"])
     assert cfg == started and extra["preset"] == "gpu"
     again, _ = baseline.parse_args([f"--resume={tmp_path}", "--sac.batch_size=384"])

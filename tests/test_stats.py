@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.stats import (
+from common.stats import (
     PAPER,
     format_p,
     t_tests,

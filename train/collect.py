@@ -38,9 +38,10 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from common import io
+from common.cli import ConfigError, parse_config, to_dict
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from mjx_stretch.scripted import ScriptedController, grasp_point_action
-from train.cli import ConfigError, parse_config, to_dict
 from train.dataset import TrajectoryDataset, make_dataset, save_dataset
 
 SOURCES = ("random", "scripted", "sac", "push")
@@ -257,7 +258,7 @@ def collect(cfg: CollectConfig, log: Callable[[str], None] = print,
 
         sac_policy, sac_params, sac_conf = load_policy(cfg.sac_run)
         sac_info = {"run_dir": str(cfg.sac_run), "deterministic": cfg.sac_deterministic,
-                    "config": _jsonable(sac_conf)}
+                    "config": io.to_json(sac_conf)}
     if rollout is None:
         rollout = make_rollout(CupPlacementEnv(cfg.env), sac_policy, cfg.sac_deterministic)
     n, b = cfg.n_trajectories, min(cfg.batch_size, cfg.n_trajectories)
@@ -296,14 +297,6 @@ def collect(cfg: CollectConfig, log: Callable[[str], None] = print,
                   "source, noise_std, noise_rho, sac_params) with SOURCES.index(source)",
     }
     return make_dataset(arrays, manifest)
-
-
-def _jsonable(x: Any) -> Any:
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return to_dict(x)
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    return x if isinstance(x, (int, float, str, bool, type(None))) else str(x)
 
 
 def summarize(ds: TrajectoryDataset) -> dict[str, Any]:
@@ -351,6 +344,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train import cli as _cli
+    from common import cli as _cli
 
     _cli.run_main(main, "train.collect", (FileNotFoundError,))

@@ -23,19 +23,18 @@ write never destroys data that was there before.
 from __future__ import annotations
 
 import dataclasses
-import datetime as _dt
 import hashlib
 import json
 import os
 import re
-import shutil
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from common import io
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -171,7 +170,7 @@ def make_dataset(arrays: Mapping[str, Any], manifest: Mapping[str, Any]) -> Traj
     n, t1, d = arrs["obs"].shape
     man = dict(manifest)
     man.setdefault("ids", [traj_id(i) for i in range(n)])
-    man.setdefault("created_at", _now())
+    man.setdefault("created_at", io.iso_ms())
     man.update(
         format_version=FORMAT_VERSION, n_trajectories=int(n), horizon=int(t1 - 1),
         obs_size=int(d), action_size=int(arrs["actions"].shape[-1]),
@@ -181,24 +180,10 @@ def make_dataset(arrays: Mapping[str, Any], manifest: Mapping[str, Any]) -> Traj
     man["ids"] = list(man["ids"])
     man["seeds"] = [int(s) for s in man["seeds"]]
     man["policy_sources"] = [str(s) for s in man["policy_sources"]]
-    man = json.loads(json.dumps(man, default=_json_default))
+    man = json.loads(io.dumps(man))
     ds = TrajectoryDataset(manifest=man, arrays=arrs)
     validate(ds, "<memory>", check_hash=False)
     return ds
-
-
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return dataclasses.asdict(x)
-    return str(x)
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 # ----------------------------------------------------------------------------- validation
@@ -297,56 +282,11 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` via a fsynced temp file + rename: all or nothing."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
-    """Atomically write ``obj`` as indented JSON."""
-    text = json.dumps(obj, indent=1, default=_json_default) + "\n"
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> str:
     """Atomically write an uncompressed npz; return its SHA-256."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{k: np.ascontiguousarray(v) for k, v in arrays.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        digest = _sha256(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return digest
+    io.atomic_write(path, lambda tmp: np.savez(
+        tmp, **{k: np.ascontiguousarray(v) for k, v in arrays.items()}))
+    return _sha256(path)
 
 
 def save_dataset(ds: TrajectoryDataset, directory: str | os.PathLike[str],
@@ -368,19 +308,14 @@ def save_dataset(ds: TrajectoryDataset, directory: str | os.PathLike[str],
                                       "replace its trajectories)")
     man = dict(ds.manifest)
     if not directory.exists():
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        tmpdir = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-        try:
+        def fill(tmpdir: Path) -> None:
             man["trajectories_sha256"] = _write_npz(tmpdir / TRAJECTORIES, ds.arrays)
-            atomic_write_json(tmpdir / MANIFEST, man)
-            os.rename(tmpdir, directory)
-        except BaseException:
-            shutil.rmtree(tmpdir, ignore_errors=True)
-            raise
-        _fsync_dir(directory.parent)
+            io.write_json(tmpdir / MANIFEST, man, indent=1)
+
+        io.publish_dir(directory, fill)
         return directory
     man["trajectories_sha256"] = _write_npz(directory / TRAJECTORIES, ds.arrays)
-    atomic_write_json(directory / MANIFEST, man)
+    io.write_json(directory / MANIFEST, man, indent=1)
     return directory
 
 
@@ -463,7 +398,7 @@ def save_pairs(directory: str | os.PathLike[str], pairs: Sequence[Pair],
     obj: dict[str, Any] = {"format_version": FORMAT_VERSION}
     obj.update(dict(meta or {}))
     obj["pairs"] = [{"pair_id": p.pair_id, "a": p.a, "b": p.b} for p in pairs]
-    atomic_write_json(path, obj)
+    io.write_json(path, obj, indent=1)
     return path
 
 

@@ -13,15 +13,15 @@ docs/MULTIHOST.md for the whole picture.
 Per host (or per GPU), the same command with its own process id::
 
     python -m train.distributed --coordinator=10.0.0.1:1234 --num_processes=2 \
-        --process_id=0 -- train.baseline --preset=gpu
+        --process_id=0 -- study.baseline --preset=gpu
     # or: JAX_COORDINATOR_ADDRESS=10.0.0.1:1234 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=1 \
-    #     python -m train.distributed -- train.baseline --preset=gpu
+    #     python -m train.distributed -- study.baseline --preset=gpu
 
 Under Slurm or Open MPI (``srun`` / ``mpirun``) the three values may be left out:
 jax reads them from the job's environment.  To try a multi-process run on one
 machine (CPU processes, loopback coordinator)::
 
-    python -m train.distributed --spawn=2 -- train.baseline --preset=cpu
+    python -m train.distributed --spawn=2 -- study.baseline --preset=cpu
 
 After ``--`` comes a module (run as ``python -m`` would) or a path to a ``.py``
 script, then its arguments.  The wrapper calls `initialize` before the target
@@ -34,7 +34,6 @@ alone writes files; nothing placed on ``jax.devices()[0]``, which is process 0's
 from __future__ import annotations
 
 import dataclasses
-import ipaddress
 import os
 import runpy
 import socket
@@ -49,6 +48,8 @@ from typing import IO, Any
 
 import jax
 import numpy as np
+
+from common import net
 
 ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
@@ -100,16 +101,6 @@ def parse_address(address: str) -> tuple[str, int]:
         raise DistributedError(f"coordinator address {address!r}: port {port} is not in "
                                "1..65535")
     return host, port
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` names this machine only (a one-machine, multi-process test)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _int_value(value: int | str | None, name: str) -> int | None:
@@ -224,7 +215,7 @@ def initialize(
         host, _ = parse_address(group.coordinator)
         kwargs.update(coordinator_address=group.coordinator,
                       num_processes=group.num_processes, process_id=group.process_id)
-        if is_loopback(host) and not os.environ.get("JAX_COORDINATOR_BIND_ADDRESS"):
+        if net.is_loopback(host) and not os.environ.get("JAX_COORDINATOR_BIND_ADDRESS"):
             kwargs["coordinator_bind_address"] = group.coordinator
         if group.process_id != 0:
             wait_for_coordinator(group.coordinator, timeout_s)
@@ -453,7 +444,7 @@ def spawn(n: int, target: str, args: Sequence[str], *, devices_per_process: int 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``[flags] -- target [args]``; spawn local processes or join and run."""
-    from train import cli
+    from common import cli
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:

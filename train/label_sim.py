@@ -16,21 +16,15 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from train.cli import ConfigError, parse_config, to_dict
-from train.dataset import (
-    DatasetError,
-    atomic_write_json,
-    load_dataset,
-    load_pairs,
-    save_pairs,
-)
+from common import io
+from common.cli import ConfigError, parse_config, to_dict
+from train.dataset import DatasetError, load_dataset, load_pairs, save_pairs
 from train.labels import append_records, read_labels
 from train.pairs import random_pairs
 from train.raters import (
@@ -107,13 +101,11 @@ def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, An
 
     if out.exists() and not cfg.overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite=true to replace it (or --seed=...)")
-    # Written beside the target and renamed over it: an old file is replaced whole or
-    # not at all, and a crash leaves at most a stray hidden .tmp file.
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    append_records(tmp, labels)
-    read_labels(tmp)  # what was written reads back
-    os.replace(tmp, out)
+    def write(tmp: Path) -> None:
+        append_records(tmp, labels)
+        read_labels(tmp)  # what was written reads back
+
+    io.atomic_write(out, write)
 
     counts = Counter(lab.label for lab in labels)
     ceiling = expected_agreement(scores, pairs, pool)
@@ -126,8 +118,8 @@ def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, An
         "config": to_dict(cfg),
     }
     eval_dir = root / "eval"
-    atomic_write_json(eval_dir / f"sim_agreement_s{cfg.seed}.json", summary)
-    atomic_write_json(eval_dir / "rater_scores.json", {
+    io.write_json(eval_dir / f"sim_agreement_s{cfg.seed}.json", summary)
+    io.write_json(eval_dir / "rater_scores.json", {
         "note": "simulation ground truth: for evaluation only, never for training",
         "score_config": to_dict(cfg.score), "scores": scores.by_id(),
         "terms": {k: {t: float(x) for t, x in zip(scores.ids, v, strict=True)}
@@ -150,6 +142,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train import cli as _cli
+    from common import cli as _cli
 
     _cli.run_main(main, "train.label_sim", (FileNotFoundError,))

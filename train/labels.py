@@ -29,7 +29,6 @@ writer does not break an older reader; missing or ill-typed required keys are er
 from __future__ import annotations
 
 import dataclasses
-import datetime as _dt
 import fcntl
 import json
 import os
@@ -37,6 +36,8 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
+
+from common import io
 
 FORMAT_VERSION = 1
 LABEL_CHOICES = ("left", "right", "tie", "skip")
@@ -70,25 +71,6 @@ class LabelFormatError(ValueError):
         if self.path is not None:
             where = f"{self.path}:{line}: " if line is not None else f"{self.path}: "
         super().__init__(where + message)
-
-
-def now_iso() -> str:
-    """The current time as ISO 8601 UTC with a ``Z`` suffix and millisecond precision."""
-    t = _dt.datetime.now(_dt.UTC)
-    return t.strftime("%Y-%m-%dT%H:%M:%S.") + f"{t.microsecond // 1000:03d}Z"
-
-
-def parse_time(text: str) -> _dt.datetime:
-    """Parse an ISO 8601 timestamp that must carry a UTC offset (``Z`` or ``+00:00``)."""
-    if not isinstance(text, str):
-        raise ValueError(f"timestamp must be a string, got {type(text).__name__}")
-    try:
-        t = _dt.datetime.fromisoformat(text.replace("Z", "+00:00") if text.endswith("Z") else text)
-    except ValueError:
-        raise ValueError(f"not an ISO 8601 timestamp: {text!r}") from None
-    if t.tzinfo is None or t.utcoffset() != _dt.timedelta(0):
-        raise ValueError(f"timestamp must be UTC (end in Z or +00:00): {text!r}")
-    return t
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,9 +164,9 @@ def _check_common(rec: PreferenceLabel | Rating) -> None:
             f"labeller must look like '{rec.source}:<id>' for source {rec.source!r}, "
             f"got {rec.labeller!r}")
     try:
-        answered = parse_time(rec.answered_at)
+        answered = io.parse_time(rec.answered_at)
         if rec.shown_at is not None:
-            shown = parse_time(rec.shown_at)
+            shown = io.parse_time(rec.shown_at)
             if shown > answered:
                 raise ValueError(
                     f"shown_at {rec.shown_at} is after answered_at {rec.answered_at}")

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from common import io
 from train.dataset import Pair, TrajectoryDataset
 from train.labels import PreferenceLabel, Rating
 
@@ -317,10 +318,6 @@ def assign(n_pairs: int, pool_size: int, seed: int, labels_per_pair: int = 1) ->
     return Assignment(np.asarray(pi, np.int64), np.asarray(ri, np.int64), np.asarray(sw, bool))
 
 
-def _iso(t: _dt.datetime) -> str:
-    return t.strftime("%Y-%m-%dT%H:%M:%S.") + f"{t.microsecond // 1000:03d}Z"
-
-
 def label_pairs(scores: Scores, pairs: Sequence[Pair], pool: Sequence[RaterParams],
                 seed: int = 0, labels_per_pair: int = 1,
                 start_time: _dt.datetime | None = None) -> list[PreferenceLabel]:
@@ -333,7 +330,7 @@ def label_pairs(scores: Scores, pairs: Sequence[Pair], pool: Sequence[RaterParam
     """
     index = {t: i for i, t in enumerate(scores.ids)}
     asg = assign(len(pairs), len(pool), seed, labels_per_pair)
-    clock = start_time or _dt.datetime.now(_dt.UTC).replace(microsecond=0)
+    clock = start_time or io.utc_now().replace(microsecond=0)
     if clock.tzinfo is None:
         clock = clock.replace(tzinfo=_dt.UTC)
     perceived_cache = {r.name: perceived(scores.steps, r) for r in pool}
@@ -353,7 +350,8 @@ def label_pairs(scores: Scores, pairs: Sequence[Pair], pool: Sequence[RaterParam
         clock = clock + _dt.timedelta(seconds=5.0 + 35.0 * float(u[2]))
         out.append(PreferenceLabel(
             pair_id=p.pair_id, left=left, right=right, label=_CHOICES[code],  # type: ignore[arg-type]
-            labeller=rater.labeller, source="sim", shown_at=_iso(shown), answered_at=_iso(clock)))
+            labeller=rater.labeller, source="sim", shown_at=io.iso_ms(shown),
+            answered_at=io.iso_ms(clock)))
     return out
 
 
@@ -373,7 +371,7 @@ def rate_trajectories(scores: Scores, traj_ids: Sequence[str], pool: Sequence[Ra
     answers uniformly at random instead. Seeded per trajectory.
     """
     index = {t: i for i, t in enumerate(scores.ids)}
-    clock = start_time or _dt.datetime.now(_dt.UTC).replace(microsecond=0)
+    clock = start_time or io.utc_now().replace(microsecond=0)
     if clock.tzinfo is None:
         clock = clock.replace(tzinfo=_dt.UTC)
     if not 1 <= ratings_per_traj <= len(pool):
@@ -393,7 +391,7 @@ def rate_trajectories(scores: Scores, traj_ids: Sequence[str], pool: Sequence[Ra
             shown = clock
             clock = clock + _dt.timedelta(seconds=5.0 + 20.0 * float(rng.random()))
             out.append(Rating(traj_id=tid, rating=value, labeller=rater.labeller, source="sim",
-                              shown_at=_iso(shown), answered_at=_iso(clock)))
+                              shown_at=io.iso_ms(shown), answered_at=io.iso_ms(clock)))
     return out
 
 

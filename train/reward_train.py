@@ -44,7 +44,6 @@ import functools
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -56,6 +55,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from common import io
+from common.cli import ConfigError, parse_config, to_dict
 from models.reward_model import (
     LOSSES,
     MODES,
@@ -72,7 +73,6 @@ from models.reward_model import (
     standardise_members,
     trajectory_step_scores,
 )
-from train.cli import ConfigError, parse_config, to_dict
 from train.labels import PreferenceLabel, latest_per_pair
 
 Array = jax.Array
@@ -783,11 +783,6 @@ def save_reward_model(out: str | os.PathLike[str], result: TrainResult,
     import orbax.checkpoint as ocp
 
     out = Path(out).absolute()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
     reward, params = result.reward, result.params
     meta = {
         "format_version": FORMAT_VERSION, "kind": "preference_reward_model",
@@ -795,26 +790,20 @@ def save_reward_model(out: str | os.PathLike[str], result: TrainResult,
         "action_size": reward.action_size, "mode": result.config.mode,
         "horizon": result.metrics.get("horizon"), "train_config": to_dict(result.config),
     }
-    (tmp / MODEL_JSON).write_text(json.dumps(meta, indent=2) + "\n")
-    (tmp / METRICS_JSON).write_text(json.dumps(
-        {**result.metrics, "history": result.history}, indent=2, default=_json_default) + "\n")
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(tmp / PARAMS_DIR, {"mlp": params.mlp, "norm": params.norm.to_dict()})
-    ckpt.wait_until_finished()
-    ckpt.close()
-    if plot:
-        plot_accuracy_curve(result.history, tmp / CURVE_PNG, best_epoch=result.metrics.get(
-            "best_epoch"), title=f"reward model ({result.config.mode})")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+
+    def fill(tmp: Path) -> None:
+        io.write_json(tmp / MODEL_JSON, meta)
+        io.write_json(tmp / METRICS_JSON, {**result.metrics, "history": result.history})
+        ckpt = ocp.StandardCheckpointer()
+        ckpt.save(tmp / PARAMS_DIR, {"mlp": params.mlp, "norm": params.norm.to_dict()})
+        ckpt.wait_until_finished()
+        ckpt.close()
+        if plot:
+            plot_accuracy_curve(result.history, tmp / CURVE_PNG, best_epoch=result.metrics.get(
+                "best_epoch"), title=f"reward model ({result.config.mode})")
+
+    io.publish_dir(out, fill, replace=True)
     return out
-
-
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic | np.ndarray | jax.Array):
-        return np.asarray(x).tolist()
-    return str(x)
 
 
 def _check_obs_size(reward: LearnedReward, obs_size: int | None, what: str) -> None:
@@ -951,8 +940,10 @@ def plot_accuracy_curve(history: Mapping[str, Sequence[float]], path: str | os.P
             ax.axvline(best_epoch, color="k", lw=0.8, ls="--", label="kept")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        io.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    finally:
+        plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- synthetic data
@@ -981,7 +972,6 @@ def synthetic_preferences(n_pairs: int, horizon: int = 20, obs_size: int = 8,
     ``sigmoid(beta * dH / std(dH))`` where H is the trajectory's mean score, answers tie
     for the ``tie_fraction`` closest pairs, and skips ``skip_fraction`` of pairs.
     """
-    from train.labels import now_iso
 
     rng = np.random.default_rng(seed)
     n = 2 * n_pairs
@@ -1008,7 +998,7 @@ def synthetic_preferences(n_pairs: int, horizon: int = 20, obs_size: int = 8,
     if tie_fraction > 0:
         choice[np.abs(dh) <= np.quantile(np.abs(dh), tie_fraction)] = "tie"
     choice[rng.random(n_pairs) < skip_fraction] = "skip"
-    stamp = now_iso()
+    stamp = io.iso_ms()
     labels = tuple(
         PreferenceLabel(pair_id=f"p{first_id // 2 + i:05d}", left=ids[left[i]],
                         right=ids[right[i]], label=str(choice[i]), labeller="sim:synthetic",
@@ -1058,6 +1048,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train import cli as _cli
+    from common import cli as _cli
 
     _cli.run_main(main, "train.reward_train", (FileNotFoundError,))

@@ -7,7 +7,7 @@ Layout of one run::
       checkpoints/<step>/  orbax checkpoints, written atomically (tmp dir + rename)
       metrics.jsonl        one JSON object per epoch (training, losses, eval, timing)
       reward_curve.png     eval return against env steps; success against wall-clock
-      eval.json            final batch evaluation (written by train.baseline / eval.evaluate)
+      eval.json            final batch evaluation (written by study.baseline / eval.evaluate)
 
 Everything here is host-side and small; nothing is jitted.  The helpers are pure
 functions or tiny classes with explicit paths, so several runs can be handled in
@@ -17,21 +17,20 @@ one process without global state.
 from __future__ import annotations
 
 import dataclasses
-import datetime as _dt
 import importlib
 import json
 import math
 import os
 import re
 import sys
-import tempfile
 import typing
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
-import numpy as np
+
+from common import io
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -62,41 +61,8 @@ def _first_line(e: BaseException, limit: int = 300) -> str:
 
 
 # --------------------------------------------------------------------------------------
-# JSON helpers
+# Temp files
 # --------------------------------------------------------------------------------------
-def _jsonable(x: Any) -> Any:
-    """Plain JSON (no NaN/Infinity, which strict parsers reject): non-finite -> null."""
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)) and np.ndim(x) == 0:
-        x = np.asarray(x).item()
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
-
-
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON via a temp file + rename, so a kill never leaves half a file; a failed
-    write (full disk) leaves the old file and no temp file, and names the cause."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(obj), f, indent=2, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise RunDirError(f"cannot write {path}: {e.strerror or e}; it is unchanged") from e
-
-
 def remove_stale_temps(run_dir: str | Path) -> list[Path]:
     """Delete the temp files a kill -9 left mid-write (``.<name>.*tmp*``, never read:
     the file they were to replace is intact).  Called when a run resumes."""
@@ -111,7 +77,7 @@ def remove_stale_temps(run_dir: str | Path) -> list[Path]:
 # --------------------------------------------------------------------------------------
 def new_run_dir(root: str | Path, prefix: str) -> Path:
     """A fresh ``<root>/<prefix>-<UTC timestamp>[-n]`` directory."""
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    stamp = io.stamp()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     for i in range(1000):
@@ -220,8 +186,8 @@ def config_differences(
     saved: Mapping[str, Any], current: Mapping[str, Any], keys: Iterable[str]
 ) -> list[str]:
     """``'sac.batch_size: run has 256, now 512'`` for every differing leaf under ``keys``."""
-    a = _flatten(_jsonable({k: saved.get(k) for k in keys}))
-    b = _flatten(_jsonable({k: current.get(k) for k in keys}))
+    a = _flatten(io.to_json({k: saved.get(k) for k in keys}))
+    b = _flatten(io.to_json({k: current.get(k) for k in keys}))
     diffs = []
     for name in sorted(set(a) | set(b)):
         old, new = a.get(name, "<absent>"), b.get(name, "<absent>")
@@ -278,7 +244,7 @@ def append_metrics(run_dir: str | Path, record: Mapping[str, Any]) -> None:
     """Append one record and fsync, so a killed run keeps every finished epoch.  A
     failed append (full disk) is cut back off, so no half record stays behind."""
     path = Path(run_dir) / METRICS_FILE
-    data = (json.dumps(_jsonable(record), sort_keys=True) + "\n").encode()
+    data = (io.dumps(record) + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     start = os.lseek(fd, 0, os.SEEK_END)
     try:
@@ -300,18 +266,7 @@ def truncate_metrics(run_dir: str | Path, max_step: int) -> list[dict[str, Any]]
     Without this, a resumed run would log the killed run's last epochs twice.
     """
     kept = [r for r in read_metrics(run_dir) if r.get("step", 0) <= max_step]
-    path = Path(run_dir) / METRICS_FILE
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            for r in kept:
-                f.write(json.dumps(r, sort_keys=True) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise RunDirError(f"cannot rewrite {path}: {e.strerror or e}; it is unchanged") from e
+    io.write_jsonl(Path(run_dir) / METRICS_FILE, kept)
     return kept
 
 
@@ -355,13 +310,8 @@ def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Pa
     fig.suptitle(Path(run_dir).name)
     fig.tight_layout()
     out = Path(run_dir) / CURVE_FILE
-    tmp = out.with_name(f".{out.name}.tmp.png")
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, out)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise RunDirError(f"cannot write {out}: {e.strerror or e}") from e
+        io.atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
     finally:
         plt.close(fig)
     return out

@@ -52,7 +52,8 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from eval import evaluate as ev
+from common import io
+from mjx_stretch import rollout as ro
 from train import distributed as dist
 from train import run_dir as rd
 
@@ -361,15 +362,15 @@ class Trainer:
         return self.config.num_evals * self.steps_per_epoch * self.config.num_envs
 
     def evaluation(self, params: PyTree, reward_params: PyTree, n_episodes: int, seed: int,
-                   random: bool = False) -> ev.EvalResult:
+                   random: bool = False) -> ro.EvalResult:
         """`EvalResult` of ``n_episodes`` with the run's compiled eval program (no new
         compilation): the policy ``params`` = (normaliser, policy), or with
         ``random=True`` the uniform-random reference policy."""
         eval_params = (jnp.float32(1.0 if random else 0.0), params)
         fn, _ = self.compiled("evaluate", eval_params, reward_params, jax.random.PRNGKey(0))
         t0 = time.perf_counter()
-        merged, _ = ev.run_rollouts(fn, eval_params, reward_params, n_episodes, seed)
-        res = ev.summarize(merged, deterministic=self.config.deterministic_eval and not random,
+        merged, _ = ro.run_rollouts(fn, eval_params, reward_params, n_episodes, seed)
+        res = ro.summarize(merged, deterministic=self.config.deterministic_eval and not random,
                            seed=seed, episode_length=int(self.config.episode_length))
         return dataclasses.replace(res, wall_s=time.perf_counter() - t0)
 
@@ -477,7 +478,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("data",))
     config = dataclasses.replace(
-        config, episode_length=ev.resolve_episode_length(env, config.episode_length)
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length)
     )
     config.validate(len(devices))
     check_memory(env, config, devices)
@@ -519,7 +520,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     minibatch_sh = NamedSharding(mesh, P(None, "data"))
 
     def wrapped_env(reward_params: PyTree) -> Any:
-        return brax_wrappers.wrap(ev.bind_reward_params(env, reward_params), episode_length=T)
+        return brax_wrappers.wrap(ro.bind_reward_params(env, reward_params), episode_length=T)
 
     def shard_envs(tree: PyTree) -> PyTree:
         return jax.tree.map(
@@ -647,7 +648,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         return state, out
 
     # ---- shardings ---------------------------------------------------------------------
-    abstract = jax.eval_shape(init, jax.random.PRNGKey(0), ev.reward_params_of(env))
+    abstract = jax.eval_shape(init, jax.random.PRNGKey(0), ro.reward_params_of(env))
 
     def leaf_sharding(x: Any) -> NamedSharding:
         return batch_sh if x.ndim and x.shape[0] == E else replicated
@@ -659,7 +660,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
                            size=replicated),
         key=replicated,
     )
-    rollout = ev.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
+    rollout = ro.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
                               config.deterministic_eval, mesh=mesh)
     return Trainer(
         env=env, config=config, mesh=mesh, networks=networks, policy_fn=policy_fn,
@@ -763,7 +764,7 @@ def _reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
     489 steps an epoch), so it shares the trainer's compilations.
     """
     resolved = dataclasses.replace(
-        config, episode_length=ev.resolve_episode_length(env, config.episode_length))
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length))
     if resolved == trainer.config:
         return trainer
     same_programs = dataclasses.replace(
@@ -781,7 +782,7 @@ def _check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
     different env config or reward function class would silently train the wrong task.
     """
     resolved = dataclasses.replace(
-        config, episode_length=ev.resolve_episode_length(env, config.episode_length))
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length))
     problems = []
     if resolved != trainer.config:
         diffs = rd.config_differences({"sac": dataclasses.asdict(trainer.config)},
@@ -934,7 +935,7 @@ def train(
     _check_trainer_fits(trainer, env, config)
     if init_from is not None and not resume:
         _check_init_from(Path(init_from), cfg, env)
-    reward_params = ev.reward_params_of(env)
+    reward_params = ro.reward_params_of(env)
     run_path = Path(run_dir) if run_dir is not None else None
     # Multi-process (train/distributed.py): every process runs this loop on one shared
     # run directory; all take part in checkpoint saves, process 0 alone writes files.
@@ -955,7 +956,7 @@ def train(
             raise rd.RunDirError(f"{run_path} already holds a run; resume it or pick a new dir")
         elif primary:
             run_path.mkdir(parents=True, exist_ok=True)
-            rd.write_json_atomic(run_path / rd.CONFIG_FILE, description)
+            io.write_json(run_path / rd.CONFIG_FILE, description)
         ckpts = rd.Checkpoints(run_path, max_to_keep=cfg.keep_checkpoints)
     elif resume:
         raise ValueError("resume=True needs a run_dir")

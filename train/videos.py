@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from train.cli import ConfigError, parse_config
+from common.cli import ConfigError, parse_config
 from train.dataset import DatasetError, load_dataset, load_pairs
 
 SEPARATOR_PX = 6
@@ -77,8 +77,8 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(env_config: dict[str, Any], height: int, width: int, camera: str) -> None:
+    from common.cli import override
     from mjx_stretch.env import EnvConfig, load_mj_model
-    from train.cli import override
 
     cfg = _env_config(env_config, EnvConfig, override)
     _WORKER.update(config=cfg, model=load_mj_model(cfg), height=height, width=width,
@@ -194,6 +194,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train import cli as _cli
+    from common import cli as _cli
 
     _cli.run_main(main, "train.videos", (FileNotFoundError,))

@@ -135,7 +135,9 @@ def parse_config(
 
 def to_dict(config: Any) -> dict[str, Any]:
     """A JSON-ready dict of a (nested) config dataclass."""
-    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+    from common import io
+
+    return io.to_json(config)
 
 
 def compile_cache_dir() -> str | None:
@@ -170,17 +172,20 @@ def run_main(main: Callable[[], Any], prog: str,
              user_errors: tuple[type[BaseException], ...] = ()) -> None:
     """Run an entry point: a user's mistake ends in one line naming it, exit status 2.
 
-    ``user_errors`` (besides ConfigError) are the exceptions that mean bad input, not a
-    bug; their message is the whole story.  STRETCH_DEBUG=1 shows the traceback too.
+    ``user_errors`` (besides ConfigError, and WriteError for a full disk) are the
+    exceptions that mean bad input or a bad environment, not a bug; their message is
+    the whole story.  STRETCH_DEBUG=1 shows the traceback too.
     Every entry point runs with the compilation cache on (`enable_compile_cache`).
     """
     import os
     import sys
 
+    from common.io import WriteError
+
     enable_compile_cache()
     try:
         status = main()
-    except (ConfigError, *user_errors) as e:
+    except (ConfigError, WriteError, *user_errors) as e:
         if os.environ.get("STRETCH_DEBUG") == "1":
             raise
         print(f"{prog}: error: {e}", file=sys.stderr)

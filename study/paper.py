@@ -1,12 +1,12 @@
 """``make paper``: the whole study in one command, and its report.
 
-    python -m eval.paper --preset=cpu|gpu --run_root=runs [--name=paper]
+    python -m study.paper --preset=cpu|gpu --run_root=runs [--name=paper]
         [--baseline_run=runs/...]   # reuse a trained baseline
         [--policies=baseline,rlhf_large]   # train only these in this call
 
-1. the baseline: SAC on the hand-coded reward (`train.baseline`);
+1. the baseline: SAC on the hand-coded reward (`study.baseline`);
 2. the paper's RLHF: preference classifiers on 50 and 500 simulated pairs (100 and
-   1000 preferences), SAC from scratch on each learned reward (`train.rlhf`);
+   1000 preferences), SAC from scratch on each learned reward (`study.rlhf`);
 3. ours: RLHF as fine-tuning of the baseline on hand-coded + learned reward, with a
    second round of preferences on the fine-tuned policy's own behaviour;
 4. evaluation of every policy (and of the scripted controller, as a humanlike
@@ -32,10 +32,12 @@ from typing import Any
 
 import numpy as np
 
-from eval.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
+from common import cli, io
+from common.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
 from mjx_stretch.env import EnvConfig
-from train import cli, sac
+from study import layout
 from train import run_dir as rd
+from train import sac
 
 # The 100-preference run goes last: it matters least, so a run cut short by a time
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels).
@@ -130,7 +132,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
     blend (1, 0); every RLHF run swaps in its own reward params. Valid when the SAC
     configs differ only in schedule (see `train.sac._reschedule`); else ``None``.
     """
-    from train import rlhf
+    from study import rlhf
 
     env = rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env))
     try:
@@ -144,11 +146,11 @@ def shared_trainer(cfg: PaperConfig) -> Any:
 
 
 def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> Path:
-    from train import baseline
+    from study import baseline
 
-    out = root / "baseline"
-    if (out / "eval.json").exists():
-        _log(f"baseline: {out} exists, kept")
+    out = root / layout.BASELINE
+    if layout.is_done(out):
+        _log(f"baseline: {out} finished before, kept")
         return out
     if cfg.baseline_run:
         return Path(cfg.baseline_run)
@@ -157,13 +159,14 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
     # The shared trainer's env is the hand-coded reward as a (1, 0) learned blend.
     baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists(),
                  env=trainer.env if trainer else None, trainer=trainer)
+    layout.mark_done(out)
     return out
 
 
 def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str,
              baseline: Path, trainer: Any = None,
              programs: dict[str, Any] | None = None) -> tuple[Path, Any]:
-    from train import rlhf
+    from study import rlhf
 
     out = root / name
     is_ours = variant == "finetune"
@@ -178,12 +181,12 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str
         sac=cfg.finetune_sac if is_ours else cfg.rlhf_sac,
         stages=("collect", "label", "reward", "sac"),
     )
-    large = root / "rlhf_large" / "dataset"
-    if is_ours and (large / "labels").is_dir():
+    large = root / "rlhf_large" / layout.DATASET
+    if is_ours and layout.is_done(large / layout.LABELS):
         # Round 0 of ours sees the very preferences the paper's 1000-preference model
         # saw; only what it does with them differs.
         rcfg = dataclasses.replace(rcfg, dataset=str(large), labels=str(
-            large / "labels" / f"sim_s{rcfg.seed}.jsonl"))
+            layout.sim_labels(large, rcfg.seed)))
     _log(f"{name}: {n_pairs} pairs, variant {variant}")
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
@@ -193,8 +196,8 @@ def existing_baseline(cfg: PaperConfig, root: Path, needed: bool) -> Path:
     """The baseline of an earlier call (or ``--baseline_run``) when this one trains none."""
     if cfg.baseline_run:
         return Path(cfg.baseline_run)
-    out = root / "baseline"
-    if needed and not (out / "eval.json").exists():
+    out = root / layout.BASELINE
+    if needed and not layout.is_done(out):
         raise cli.ConfigError(f"ours fine-tunes the baseline, and {out} holds no finished "
                               "baseline: add baseline to --policies or give --baseline_run")
     return out
@@ -203,40 +206,40 @@ def existing_baseline(cfg: PaperConfig, root: Path, needed: bool) -> Path:
 def record_call(root: Path, preset: str, call: dict[str, Any] | None) -> dict[str, Any]:
     """Append this call's wall-clock and machine to ``timing.json``; the study's
     wall-clock is the sum over the calls that trained (a report-only call adds none)."""
-    path = root / "timing.json"
+    path = root / layout.TIMING_FILE
     calls = json.loads(path.read_text())["calls"] if path.exists() else []
     timing = {"preset": preset, "wall_s": sum(c["wall_s"] for c in calls), "calls": calls}
     if call is not None:
         calls.append(call)
         timing["wall_s"] += call["wall_s"]
-        rd.write_json_atomic(path, timing)
+        io.write_json(path, timing)
     return timing
 
 
 def final_policy(run: Path) -> Path:
     """The SAC directory of an RLHF run (its last round) or the baseline itself."""
-    rounds = sorted(run.glob("round*/sac"))
+    rounds = sorted(run.glob(f"round*/{layout.SAC}"))
     if rounds:
         return rounds[-1]
-    return run / "sac" if (run / "sac").exists() else run
+    return run / layout.SAC if (run / layout.SAC).exists() else run
 
 
 def assess(assessor: Any, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
-    """Assess policies (cached in ``assess/<name>.json``), in the order given; keep 4
+    """Assess policies (kept in ``assess/<name>/``), in the order given; keep 4
     episodes of each for the frame strips and videos."""
     results: dict[str, Any] = {}
     for name, run in policies.items():
-        cache = root / "assess" / f"{name}.json"
-        if cache.exists():
-            results[name] = json.loads(cache.read_text())
+        stage = layout.assessment(root, name)
+        if layout.is_done(stage):
+            results[name] = json.loads((stage / layout.ASSESSMENT_FILE).read_text())
             continue
         res, ds = assessor.assess(run)
-        episodes = root / "media" / f"{name}_episodes.npz"
-        episodes.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(episodes, qpos=ds.arrays["qpos"][:4],
-                            goal_pos=ds.arrays["goal_pos"][:4])
+        episodes = root / layout.MEDIA / f"{name}_episodes.npz"
+        io.atomic_write(episodes, lambda tmp, ds=ds: np.savez_compressed(
+            tmp, qpos=ds.arrays["qpos"][:4], goal_pos=ds.arrays["goal_pos"][:4]))
         res["episodes"] = str(episodes.relative_to(root))
-        rd.write_json_atomic(cache, res)
+        io.write_json(stage / layout.ASSESSMENT_FILE, res)
+        layout.mark_done(stage)
         results[name] = res
         _log(f"assess {name}: success {res['success']['success_rate']:.1%} over "
              f"{res['success']['n_episodes']}, humanness {res['humanness']['mean']:.2f}")
@@ -251,8 +254,8 @@ def render_media(cfg: PaperConfig, root: Path, results: dict[str, Any]) -> None:
     """
     for name, res in results.items():
         data = np.load(root / res["episodes"])
-        strip = root / "media" / f"{name}_strip.png"
-        video = root / "media" / f"{name}.mp4"
+        strip = root / layout.MEDIA / f"{name}_strip.png"
+        video = root / layout.MEDIA / f"{name}.mp4"
         frame_strip(data["qpos"][0], data["goal_pos"][0], cfg.env, strip)
         write_policy_video(data["qpos"], data["goal_pos"], cfg.env, video)
 
@@ -267,7 +270,8 @@ def frame_strip(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig, path: Pa
     idx = np.linspace(0, len(qpos) - 1, n_frames).round().astype(int)
     frames = render_trajectory(qpos[idx], goal, env_cfg, height=180, width=240)
     path.parent.mkdir(parents=True, exist_ok=True)
-    mediapy.write_image(path, np.concatenate(list(frames), axis=1))
+    io.atomic_write(path, lambda tmp: mediapy.write_image(tmp, np.concatenate(list(frames),
+                                                                        axis=1)))
     return path
 
 
@@ -412,7 +416,7 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
     names - a report re-rendered on a CPU machine still says where the numbers came from.
     ``vers``: this machine's `versions()`.
     """
-    media = root / "media"
+    media = root / layout.MEDIA
     media.mkdir(parents=True, exist_ok=True)
     figures = []
     for name, run in runs.items():
@@ -450,7 +454,7 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
                 _pct(m.get("val_accuracy")), _pct(ceiling)])
     stats = {"table_one": t1s, "table_two": t2s}
     vers = vers or versions()
-    rd.write_json_atomic(root / "results.json", {"results": results, "stats": stats,
+    io.write_json(root / layout.RESULTS_FILE, {"results": results, "stats": stats,
                                                  "config": cli.to_dict(cfg),
                                                  "versions": vers, "wall_s": wall_s,
                                                  "calls": list(trained_on)})
@@ -514,13 +518,13 @@ def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
             md_lines.append(f"```\n{value}\n```")
             html_parts.append(f"<pre>{html.escape(value)}</pre>")
         md_lines.append("")
-    md_path, html_path = root / "report.md", root / "report.html"
-    md_path.write_text("\n".join(md_lines))
+    md_path, html_path = root / layout.REPORT_MD, root / layout.REPORT_HTML
+    io.write_text(md_path, "\n".join(md_lines))
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
              "padding:4px 8px;font-size:14px}th{background:#eee}img{max-width:100%}"
              "pre{background:#f6f6f6;padding:1em;overflow:auto;font-size:12px}")
-    html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>"
+    io.write_text(html_path, f"<!doctype html><html><head><meta charset='utf-8'><title>"
                          f"RLHF Stretch report</title><style>{style}</style></head><body>"
                          + "\n".join(html_parts) + "</body></html>")
     return md_path, html_path
@@ -575,8 +579,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {
         name: final for name, final in finals.items()
-        if (root / "assess" / f"{name}.json").exists() or (final / "DONE").exists()
-        or (final / "eval.json").exists()}
+        if layout.is_done(layout.assessment(root, name)) or layout.is_done(final)}
     if cfg.include_scripted:
         policies["scripted"] = None
     results = assess(assessor, policies, root)
@@ -593,4 +596,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli.run_main(main, "eval.paper", (rd.RunDirError, FileNotFoundError))
+    cli.run_main(main, "study.paper", (rd.RunDirError, FileNotFoundError))

@@ -1,12 +1,13 @@
 """``make train-rlhf``: dataset -> labels -> reward model -> SAC on it -> evaluation.
 
-    python -m train.rlhf --preset=cpu|gpu --run_root=runs [--n_pairs=50|500]
+    python -m study.rlhf --preset=cpu|gpu --run_root=runs [--n_pairs=50|500]
         [--variant=paper|finetune] [--baseline_run=runs/baseline-...]
         [--labels=datasets/NAME/labels/human.jsonl] [--dataset=datasets/NAME]
         [--rounds=2] [--stages=collect,label,reward,sac,eval] [--run_dir=runs/rlhf-...]
 
 Stages, each also runnable alone on an existing run directory (``--run_dir`` and
-``--stages=...``); a stage whose output exists is skipped, so a killed run continues:
+``--stages=...``); a finished stage (`study.layout`: its DONE.json) is skipped, so a
+killed run continues:
 
 1. **collect** trajectories of a stochastic policy (`train.collect`; the paper: a
    stochastic policy, each trajectory shown once, in random pairs);
@@ -37,9 +38,11 @@ from typing import Any
 
 import jax
 
+from common import cli, io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
-from train import cli, sac
+from study import layout
 from train import run_dir as rd
+from train import sac
 from train.collect import CollectConfig
 from train.label_sim import LabelSimConfig
 from train.reward_train import RewardTrainConfig
@@ -126,9 +129,9 @@ def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
 
     if cfg.dataset and round_idx == 0:
         return Path(cfg.dataset)
-    out = round_dir / "dataset"
-    if (out / "manifest.json").exists():
-        _log(f"collect: {out} exists, kept")
+    out = round_dir / layout.DATASET
+    if layout.is_done(out):
+        _log(f"collect: {out} finished before, kept")
         return out
     ccfg = dataclasses.replace(cfg.collect, out=str(out), n_trajectories=cfg.trajectories,
                                seed=cfg.seed + 1000 * round_idx, env=cfg.env)
@@ -144,7 +147,9 @@ def stage_collect(cfg: RLHFConfig, round_dir: Path, round_idx: int,
             programs[key] = make_rollout(CupPlacementEnv(cfg.env))
         rollout = programs[key]
     ds = collect(ccfg, log=_log, rollout=rollout)
-    save_dataset(ds, out)
+    # A dataset without DONE.json is a killed stage's: replaced whole (same seeds).
+    save_dataset(ds, out, overwrite=out.exists())
+    layout.mark_done(out, trajectories=ds.n)
     _log(f"collect: {ds.n} trajectories -> {out}")
     return out
 
@@ -155,14 +160,15 @@ def stage_label(cfg: RLHFConfig, dataset: Path, round_idx: int) -> Path:
 
     if cfg.labels and round_idx == 0:
         return Path(cfg.labels)
-    out = dataset / "labels" / f"sim_s{cfg.seed + round_idx}.jsonl"
-    if out.exists():
-        _log(f"label: {out} exists, kept")
+    out = layout.sim_labels(dataset, cfg.seed + round_idx)
+    if layout.is_done(out.parent) and layout.done_info(out.parent).get("file") == out.name:
+        _log(f"label: {out} finished before, kept")
         return out
     lcfg = dataclasses.replace(cfg.label, dataset=str(dataset), n_pairs=cfg.n_pairs,
                                seed=cfg.seed + round_idx, pair_seed=cfg.seed + round_idx,
-                               out=str(out))
+                               out=str(out), overwrite=True)
     summary = label_run(lcfg, log=_log)
+    layout.mark_done(out.parent, file=out.name, labels=summary.get("n_labels"))
     _log(f"label: {summary.get('n_labels', '?')} labels -> {out}")
     return out
 
@@ -176,8 +182,8 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
     from train.labels import read_labels
     from train.reward_train import hand_step_stats, save_reward_model, train_reward_model
 
-    if (out / "reward_model.json").exists():
-        _log(f"reward: {out} exists, kept")
+    if layout.is_done(out):
+        _log(f"reward: {out} finished before, kept")
         return out
     from train.raters import score_dataset
 
@@ -200,6 +206,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
                                 all_labels, cfg.reward, hand_stats=stats,
                                 oracle_scores=np.concatenate(oracle), log=_log)
     save_reward_model(out, result)
+    layout.mark_done(out, val_accuracy=result.metrics.get("val_accuracy"))
     m = result.metrics
     _log(f"reward: val accuracy {m.get('val_accuracy', float('nan')):.3f} -> {out}")
     return out
@@ -237,7 +244,7 @@ def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
 def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
               init_from: Path | None, trainer: Any = None) -> tuple[Path, Any]:
     """SAC on the learned reward (from scratch, or fine-tuning ``init_from``)."""
-    if (out / "DONE").exists():
+    if layout.is_done(out):
         _log(f"sac: {out} finished before, kept")
         return out, trainer
     env = learned_env(cfg, reward_model)
@@ -249,18 +256,22 @@ def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
                                      "hand_weight": cfg.hand_weight,
                                      "learned_weight": cfg.learned_weight,
                                      "init_from": str(init_from) if init_from else None})
-    (out / "DONE").write_text(json.dumps({"env_steps": result.env_steps}) + "\n")
+    layout.mark_done(out, env_steps=result.env_steps)
     return out, trainer
 
 
 def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
-    """Success over ``eval_episodes``, humanness and behaviour -> ``out`` (JSON)."""
+    """Success over ``eval_episodes``, humanness and behaviour -> ``out``/assessment.json."""
     from eval.assess import AssessConfig, assess_policy
 
+    if layout.is_done(out):
+        _log(f"eval: {out} finished before, kept")
+        return json.loads((out / layout.ASSESSMENT_FILE).read_text())
     acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_rated=cfg.rated_episodes,
                         n_trials=min(20, cfg.eval_episodes))
     result = assess_policy(policy_run, cfg.env, acfg)
-    rd.write_json_atomic(out, result)
+    io.write_json(out / layout.ASSESSMENT_FILE, result)
+    layout.mark_done(out)
     s, h = result["success"], result["humanness"]
     _log(f"eval: success {s['success_rate']:.1%} over {s['n_episodes']} episodes, "
          f"humanness {h['mean']:.2f} (sd {h['sd']:.2f}, n={h['n']}) -> {out}")
@@ -296,31 +307,31 @@ def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
     """
     preflight(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    rd.write_json_atomic(run_dir / "rlhf_config.json", cli.to_dict(cfg))
+    io.write_json(run_dir / layout.RLHF_CONFIG_FILE, cli.to_dict(cfg))
     datasets: list[Path] = []
     labels: list[Path] = []
     policy: Path | None = None
     init = Path(cfg.baseline_run) if cfg.variant == "finetune" and cfg.baseline_run else None
     result: dict[str, Any] = {}
     for r in range(cfg.rounds):
-        rdir = run_dir if cfg.rounds == 1 else run_dir / f"round{r}"
+        rdir = layout.round_dir(run_dir, r, cfg.rounds)
         rdir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        if "collect" in cfg.stages or cfg.dataset or (rdir / "dataset").exists():
+        if "collect" in cfg.stages or cfg.dataset or (rdir / layout.DATASET).exists():
             datasets.append(stage_collect(cfg, rdir, r, policy, programs))
         if "label" in cfg.stages or cfg.labels or datasets:
             labels.append(stage_label(cfg, datasets[-1], r) if "label" in cfg.stages
-                          else Path(cfg.labels or datasets[-1] / "labels"))
-        model = rdir / "reward_model"
+                          else Path(cfg.labels or datasets[-1] / layout.LABELS))
+        model = rdir / layout.REWARD_MODEL
         if "reward" in cfg.stages:
             stage_reward(cfg, datasets, labels, model)
-        sac_dir = rdir / "sac"
+        sac_dir = rdir / layout.SAC
         if "sac" in cfg.stages:
             _, trainer = stage_sac(cfg, model, sac_dir, policy or init, trainer)
         if sac_dir.exists():
             policy = sac_dir
         if "eval" in cfg.stages and policy is not None:
-            result = stage_eval(cfg, policy, rdir / "eval.json")
+            result = stage_eval(cfg, policy, rdir / layout.EVAL)
         _log(f"round {r}: {time.perf_counter() - t0:.0f} s")
     return result, trainer
 
@@ -340,4 +351,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli.run_main(main, "train.rlhf", (rd.RunDirError, FileNotFoundError, sac.TooLargeError))
+    cli.run_main(main, "study.rlhf", (rd.RunDirError, FileNotFoundError, sac.TooLargeError))

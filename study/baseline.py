@@ -1,6 +1,6 @@
 """``make train-baseline``: SAC on the cup task with the hand-coded reward.
 
-    python -m train.baseline --preset=cpu|gpu --run_root=runs [--sac.batch_size=512]
+    python -m study.baseline --preset=cpu|gpu --run_root=runs [--sac.batch_size=512]
         [--env.episode_length=100] [--env.reward.goal=3.0] [--eval_episodes=1000]
         [--resume=runs/baseline-gpu-...]
 
@@ -22,10 +22,12 @@ from typing import Any
 
 import jax
 
+from common import cli, io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
-from train import cli, sac
+from study import layout
 from train import distributed as dist
 from train import run_dir as rd
+from train import sac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +114,7 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
     """Train into ``run`` (continuing it if ``resume``), evaluate, write eval.json.
 
     ``env`` may carry another reward function whose params make it the hand-coded
-    reward (e.g. `train.rlhf.hand_coded_as_learned`), with a ``trainer`` built for it,
+    reward (e.g. `study.rlhf.hand_coded_as_learned`), with a ``trainer`` built for it,
     so the baseline and the RLHF runs share one compiled program.
     """
     env = env if env is not None else CupPlacementEnv(cfg.env)
@@ -123,7 +125,7 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
     t0 = time.perf_counter()
     result = sac.train(
         env, cfg.sac, run, resume=bool(resume), trainer=trainer,
-        extra_config={"command": "train.baseline", "preset": extra["preset"],
+        extra_config={"command": "study.baseline", "preset": extra["preset"],
                       "baseline": {"eval_episodes": cfg.eval_episodes,
                                    "eval_seed": cfg.eval_seed}},
     )
@@ -141,15 +143,15 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
         "preset": extra["preset"],
     }
     if cfg.video_episodes > 0:
-        from eval import evaluate as ev
+        from mjx_stretch import rollout as ro
 
-        vid = ev.evaluate_policy(
+        vid = ro.evaluate_policy(
             env, result.policy_fn, result.params, cfg.video_episodes,
             cfg.sac.deterministic_eval, cfg.eval_seed, video_path=run / "eval.mp4",
             video_episodes=cfg.video_episodes)
         out["video_path"] = vid.video_path
     if dist.is_primary():
-        rd.write_json_atomic(run / "eval.json", out)
+        io.write_json(run / layout.EVAL_FILE, out)
     lo, hi = final.success_ci95
     print(
         f"[baseline] {final.n_episodes} eval episodes: success {final.success_rate:.1%} "
@@ -162,4 +164,4 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
 
 
 if __name__ == "__main__":
-    cli.run_main(main, "train.baseline", (rd.RunDirError, FileNotFoundError, ValueError))
+    cli.run_main(main, "study.baseline", (rd.RunDirError, FileNotFoundError, ValueError))

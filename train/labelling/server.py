@@ -1,8 +1,8 @@
 """A local web page where people label preference pairs and rate humanness.
 
-    python -m train.label_server --dataset=datasets/NAME [--host=127.0.0.1] [--port=8765]
+    python -m train.labelling --dataset=datasets/NAME [--host=127.0.0.1] [--port=8765]
         [--mode=pairs|ratings] [--store=DIR] [--verbose=true]
-    python -m train.label_server export --dataset=datasets/NAME --out=FILE.jsonl
+    python -m train.labelling export --dataset=datasets/NAME --out=FILE.jsonl
         [--ratings_out=FILE.jsonl] [--store=DIR] [--all_answers=true]
 
 docs/LABELLING.md is the user's side; this docstring is the why of the design.
@@ -34,7 +34,6 @@ import datetime as _dt
 import email.utils
 import fcntl
 import hashlib
-import ipaddress
 import json
 import os
 import re
@@ -48,11 +47,12 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, unquote, urlsplit
 
+from common import io, net
+from common.cli import ConfigError, parse_config
 from train import labels as L
-from train.cli import ConfigError, parse_config
 from train.dataset import DatasetError, Pair, load_pairs, read_manifest
 
-PAGE_DIR = Path(__file__).with_name("label_page")
+PAGE_DIR = Path(__file__).with_name("page")
 # URL -> (file in PAGE_DIR, content type). A fixed table, so no URL ever becomes a path.
 STATIC_ROUTES: Mapping[str, tuple[str, str]] = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -76,7 +76,7 @@ CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; media-src 'self
 
 @dataclasses.dataclass(frozen=True)
 class ServerConfig:
-    """Command line of the server (``--field=value``, parsed by :mod:`train.cli`)."""
+    """Command line of the server (``--field=value``, parsed by :mod:`common.cli`)."""
 
     dataset: str = ""
     host: str = "127.0.0.1"
@@ -206,12 +206,8 @@ def repair_torn_tail(path: Path) -> Path | None:
             return None
         except ValueError:
             pass
-        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-        aside = path.with_name(f"{path.name}.torn-{stamp}")
-        with open(aside, "wb") as g:
-            g.write(data[cut:])
-            g.flush()
-            os.fsync(g.fileno())
+        aside = path.with_name(f"{path.name}.torn-{io.stamp()}")
+        io.write_bytes(aside, data[cut:])
         f.truncate(cut)
         f.flush()
         os.fsync(f.fileno())
@@ -327,20 +323,12 @@ def _shown_at(value: Any, answered: _dt.datetime) -> str | None:
     if value is None:
         return None
     try:
-        shown = L.parse_time(value)
+        shown = io.parse_time(value)
     except ValueError as e:
         raise HTTPError(400, f"shown_at: {e}") from None
     if shown > answered + CLOCK_SLACK:
         raise HTTPError(400, f"shown_at {value} is in the future")
-    return value if shown <= answered else _iso(answered)
-
-
-def _iso(t: _dt.datetime) -> str:
-    return t.strftime("%Y-%m-%dT%H:%M:%S.") + f"{t.microsecond // 1000:03d}Z"
-
-
-def _now() -> _dt.datetime:
-    return _dt.datetime.now(_dt.UTC)
+    return value if shown <= answered else io.iso_ms(answered)
 
 
 class LabelApp:
@@ -419,7 +407,7 @@ class LabelApp:
                              if isinstance(prev, L.PreferenceLabel) else prev.rating)
         done = sum(1 for i in order if i in done_ids)
         return {"mode": mode, "labeller": lid, "done": done, "total": len(order),
-                "item": out, "shown_at": _iso(_now())}
+                "item": out, "shown_at": io.iso_ms()}
 
     def answer_pair(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one preference; 409 if already answered."""
@@ -445,10 +433,10 @@ class LabelApp:
         revise = body.get("revise", False)
         if not isinstance(revise, bool):
             raise HTTPError(400, f"revise must be true or false, got {revise!r}")
-        now = _now()
+        now = io.utc_now()
         rec = L.PreferenceLabel(
             pair_id=pair_id, left=expected[0], right=expected[1], label=label,
-            labeller=labeller, source="human", answered_at=_iso(now),
+            labeller=labeller, source="human", answered_at=io.iso_ms(now),
             shown_at=_shown_at(body["shown_at"], now))
         path = self.store.pref_path(lid)
         with self.store.lock(lid):
@@ -484,9 +472,9 @@ class LabelApp:
         revise = body.get("revise", False)
         if not isinstance(revise, bool):
             raise HTTPError(400, f"revise must be true or false, got {revise!r}")
-        now = _now()
+        now = io.utc_now()
         rec = L.Rating(traj_id=traj_id, rating=rating, labeller=labeller, source="human",
-                       answered_at=_iso(now), shown_at=_shown_at(body["shown_at"], now))
+                       answered_at=io.iso_ms(now), shown_at=_shown_at(body["shown_at"], now))
         path = self.store.rating_path(lid)
         total = len(self.dataset.traj_ids)
         with self.store.lock(lid):
@@ -559,15 +547,6 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     return first, last
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 _LOCAL_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
 
 
@@ -579,7 +558,7 @@ class LabelHTTPServer(ThreadingHTTPServer):
 
     def __init__(self, address: tuple[str, int], app: LabelApp) -> None:
         self.app = app
-        self.loopback_only = _is_loopback(address[0])
+        self.loopback_only = net.is_loopback(address[0])
         self.address_family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
         super().__init__(address, LabelRequestHandler)
 
@@ -858,23 +837,6 @@ class ExportError(ValueError):
     """Labels that cannot be exported as they stand (wrong dataset, bad destination)."""
 
 
-def _write_jsonl_atomic(path: Path, records: Sequence[L.Record]) -> None:
-    """Write a whole file or nothing: temp file, fsync, rename, fsync the folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        for r in records:
-            f.write(json.dumps(r.to_json(), ensure_ascii=False) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
-
-
 def _refuse_inside(out: Path, store: LabelStore) -> None:
     parent = out.resolve().parent
     for folder in (store.root / "labels", store.root / "ratings"):
@@ -918,7 +880,7 @@ def export_labels(config: ExportConfig) -> dict[str, int]:
                 prefs.append(lab)
         if not config.all_answers:
             prefs = L.latest_per_pair(prefs)
-        _write_jsonl_atomic(out, prefs)
+        io.write_jsonl(out, [r.to_json() for r in prefs], sort_keys=False)
         if len(L.read_labels(out)) != len(prefs):
             raise ExportError(f"{out}: read back a different number of labels")
         counts["preferences"] = len(prefs)
@@ -935,7 +897,7 @@ def export_labels(config: ExportConfig) -> dict[str, int]:
                 ratings.append(r)
         if not config.all_answers:
             ratings = _latest_ratings(ratings)
-        _write_jsonl_atomic(rout, ratings)
+        io.write_jsonl(rout, [r.to_json() for r in ratings], sort_keys=False)
         if len(L.read_ratings(rout)) != len(ratings):
             raise ExportError(f"{rout}: read back a different number of ratings")
         counts["ratings"] = len(ratings)
