@@ -23,6 +23,7 @@ import numpy as np
 from common.stats import wilson_interval
 from eval.behaviour import episode_measures, summarise_measures
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.rollout import episode_success
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +88,7 @@ class Assessor:
         """(summary dict, the rollouts dataset) for one policy."""
         c = self.config
         ds = self.rollouts(sac_run)
-        final = np.asarray(ds.arrays["success"])[:, -1] > 0.5
+        final = episode_success(ds.arrays["success"], ds.arrays["done"])
         k = int(final.sum())
         out: dict[str, Any] = {
             "policy": str(sac_run) if sac_run else "scripted",

@@ -1,11 +1,11 @@
 """Rollouts of a policy in any brax env, and what they measure.
 
-Two shapes of the same loop (a ``vmap`` over episodes of a ``lax.scan`` over time):
-`rollout` keeps every step (videos, the raters, tests); `make_rollout` reduces
-on the fly to what evaluation needs (return, reward terms, success and the other
-metrics at the last counted step), so 1000 episodes cost no more memory than one
-batch.  Training-time evaluation (train.sac), `evaluate_policy` and the
-eval.evaluate command all run `make_rollout`; success is `summarize`'s alone.
+One loop, `scan_episodes`, steps a batch of episodes together; each rollout is that
+loop with its own policy step and record: `make_rollout` reduces the steps to what
+evaluation needs (return, reward terms, the final metrics), so the training-time
+evaluation (train.sac), `evaluate_policy` and the eval.evaluate command share one
+compiled program; `train.collect` records the dataset layout; `rollout` keeps every
+step.  `episode_success` is the one definition of success.
 
 The reward-params protocol (docs/INTERFACES.md) lives here too: an env whose
 reward params are data of the compiled step, rebound inside a trace.
@@ -35,6 +35,57 @@ RolloutFn = Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
 StatePolicy = Callable[[State, jax.Array], jax.Array]
 
 
+def scan_episodes(
+    env: Env,
+    state: State,
+    keys: jax.Array,
+    policy_step: Callable[[Any, State, jax.Array], tuple[Any, jax.Array]],
+    record: Callable[[State, jax.Array], dict[str, jax.Array]],
+    carry: Any = None,
+    constrain: Callable[[State], State] = lambda s: s,
+) -> tuple[State, dict[str, jax.Array]]:
+    """The one rollout loop: a batch of episodes stepped together for ``len(keys)`` steps.
+
+    ``state`` is a batch of env states (``vmap(env.reset)``); ``policy_step(carry,
+    state, key) -> (carry, actions)`` acts for the whole batch (its carry holds what a
+    policy keeps between steps, e.g. correlated noise); ``record(next_state, actions)``
+    picks what to keep of each step; ``constrain`` places each new batch of states
+    (a sharding constraint on several devices).  Returns the last states and the records,
+    ``[T, B, ...]``.  Every rollout here (evaluation, collection, videos) is this loop.
+    """
+    step = jax.vmap(env.step)
+
+    def body(c: tuple[State, Any], k: jax.Array) -> tuple[tuple[State, Any], dict]:
+        s, pc = c
+        pc, action = policy_step(pc, s, k)
+        nxt = constrain(step(s, action))
+        return (nxt, pc), record(nxt, action)
+
+    (last, _), recs = jax.lax.scan(body, (state, carry), keys)
+    return last, recs
+
+
+def counted_steps(done: jax.Array) -> jax.Array:
+    """``[.., T]`` 1.0 for the steps that count: up to and including the first step
+    flagged done (unstable physics ends an episode), 0.0 after it."""
+    done = jnp.asarray(done, jnp.float32)
+    alive_after = jnp.cumprod(1.0 - done, axis=-1)
+    return jnp.concatenate([jnp.ones_like(done[..., :1]), alive_after[..., :-1]], axis=-1)
+
+
+def final_value(values: jax.Array, done: jax.Array) -> jax.Array:
+    """Each episode's value at its last counted step (`counted_steps`)."""
+    last = jnp.sum(counted_steps(done), axis=-1).astype(jnp.int32) - 1
+    return jnp.take_along_axis(values, last[..., None], axis=-1)[..., 0]
+
+
+def episode_success(success: Any, done: Any) -> np.ndarray:
+    """Whether each episode ended in success: its ``success`` metric at the last
+    counted step above one half.  The one definition of success, for evaluation,
+    training-time evaluation and assessment."""
+    return np.asarray(final_value(jnp.asarray(success, jnp.float32), done)) > 0.5
+
+
 def rollout(env: Env, policy: StatePolicy, rng: jax.Array, n_episodes: int,
             episode_length: int | None = None) -> dict[str, jax.Array]:
     """Run ``n_episodes`` fixed-horizon episodes; return per-step arrays.
@@ -49,29 +100,27 @@ def rollout(env: Env, policy: StatePolicy, rng: jax.Array, n_episodes: int,
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
     horizon = episode_length or env.config.episode_length  # type: ignore[attr-defined]
     feats_fn = getattr(env, "trajectory_features", None)
+    k_reset, k_act = jax.vmap(jax.random.split, out_axes=1)(
+        jax.random.split(rng, n_episodes))
+    s0 = jax.vmap(env.reset)(k_reset)
+    step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, horizon))(k_act), 0, 1)
 
-    def one(key: jax.Array) -> dict[str, jax.Array]:
-        k_reset, k_act = jax.random.split(key)
-        s0 = env.reset(k_reset)
-
-        def body(s: State, k: jax.Array) -> tuple[State, dict[str, jax.Array]]:
-            a = policy(s, k)
-            s2 = env.step(s, a)
-            out = {"obs": s2.obs, "actions": jnp.clip(a, -1, 1), "reward": s2.reward,
-                   "done": s2.done, **{f"metrics/{k}": v for k, v in s2.metrics.items()}}
-            if feats_fn is not None:
-                out.update({f"features/{k}": v for k, v in feats_fn(s2).items()})
-            return s2, out
-
-        _, traj = jax.lax.scan(body, s0, jax.random.split(k_act, horizon))
-        traj["obs"] = jnp.concatenate([s0.obs[None], traj["obs"]])
+    def record(s2: State, a: jax.Array) -> dict[str, jax.Array]:
+        out = {"obs": s2.obs, "actions": jnp.clip(a, -1, 1), "reward": s2.reward,
+               "done": s2.done, **{f"metrics/{k}": v for k, v in s2.metrics.items()}}
         if feats_fn is not None:
-            f0 = feats_fn(s0)
-            for k, v in f0.items():
-                traj[f"features/{k}"] = jnp.concatenate([v[None], traj[f"features/{k}"]])
-        return traj
+            out.update({f"features/{k}": v for k, v in jax.vmap(feats_fn)(s2).items()})
+        return out
 
-    return jax.vmap(one)(jax.random.split(rng, n_episodes))
+    _, recs = scan_episodes(env, s0, step_keys,
+                            lambda c, s, k: (c, jax.vmap(policy)(s, k)), record)
+    traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), recs)
+    traj["obs"] = jnp.concatenate([s0.obs[:, None], traj["obs"]], axis=1)
+    if feats_fn is not None:
+        for k, v in jax.vmap(feats_fn)(s0).items():
+            traj[f"features/{k}"] = jnp.concatenate([v[:, None], traj[f"features/{k}"]],
+                                                    axis=1)
+    return traj
 
 
 def make_rollout_fn(env: Env, policy: StatePolicy, n_episodes: int,
@@ -142,8 +191,8 @@ def summarize(
     returns = np.asarray(out["returns"], np.float64)
     n = int(returns.shape[0])
     final = {k: np.asarray(v, np.float64) for k, v in out["final"].items()}
-    if "success" in final:
-        succ = float(np.sum(final["success"] > 0.5))
+    if "success" in out:
+        succ = float(np.sum(episode_success(out["success"], out["done"])))
         rate = succ / n
         ci = wilson_interval(succ, n)
     else:
@@ -197,7 +246,7 @@ def make_rollout(
             tree,
         )
 
-    def record(e: Any, state: Any) -> dict[str, jax.Array]:
+    def video(e: Any, state: Any) -> dict[str, jax.Array]:
         head = jax.tree.map(lambda x: x[:n_record], state)
         feats = jax.vmap(e.trajectory_features)(head)
         return {k: feats[k] for k in ("qpos", "goal_pos") if k in feats}
@@ -209,35 +258,33 @@ def make_rollout(
         as_f32 = lambda x: jnp.asarray(x, jnp.float32)
         term_keys = sorted(k for k in state.metrics if k.startswith("reward/"))
         final_keys = sorted(k for k in state.metrics if not k.startswith("reward/"))
-        ones = jnp.ones((n_episodes,), jnp.float32)
-        carry0 = (
-            state,
-            jnp.zeros_like(ones),  # return so far
-            ones,  # still active (not terminated by unstable physics)
-            {k: jnp.zeros_like(ones) for k in term_keys},
-            {k: as_f32(state.metrics[k]) for k in final_keys},
-        )
 
-        def body(carry: tuple, k: jax.Array) -> tuple[tuple, Any]:
-            state, ret, active, sums, final = carry
-            action = policy_fn(params, state.obs, k, deterministic)
-            nstate = constrain(jax.vmap(e.step)(state, action))
-            ret = ret + active * as_f32(nstate.reward)
-            sums = {m: s + active * as_f32(nstate.metrics[m]) for m, s in sums.items()}
-            final = {
-                m: jnp.where(active > 0, as_f32(nstate.metrics[m]), f) for m, f in final.items()
-            }
-            active = active * (1.0 - as_f32(nstate.done))
-            rec = record(e, nstate) if n_record else None
-            return (nstate, ret, active, sums, final), rec
+        def act(c: Any, s: Any, k: jax.Array) -> tuple[Any, jax.Array]:
+            return c, policy_fn(params, s.obs, k, deterministic)
+
+        def record(nstate: Any, action: jax.Array) -> dict[str, Any]:
+            rec = {"reward": as_f32(nstate.reward), "done": as_f32(nstate.done),
+                   **{m: as_f32(nstate.metrics[m]) for m in term_keys + final_keys}}
+            if n_record:
+                rec["video"] = video(e, nstate)
+            return rec
 
         keys = jax.random.split(k_act, episode_length)
-        (_, ret, _, sums, final), recs = jax.lax.scan(body, carry0, keys)
-        out: dict[str, Any] = {"returns": ret, "terms": sums, "final": final}
+        _, recs = scan_episodes(e, state, keys, act, record, constrain=constrain)
+        per_step = {k: v.T for k, v in recs.items() if k != "video"}  # [N, T]
+        counted = counted_steps(per_step["done"])
+        out: dict[str, Any] = {
+            "returns": jnp.sum(counted * per_step["reward"], axis=-1),
+            "terms": {m: jnp.sum(counted * per_step[m], axis=-1) for m in term_keys},
+            "final": {m: final_value(per_step[m], per_step["done"]) for m in final_keys},
+            "done": per_step["done"],
+        }
+        if "success" in state.metrics:
+            out["success"] = per_step["success"]
         if n_record:  # [n_record, T+1, ...], index 0 the reset state
             out["video"] = jax.tree.map(
                 lambda first, rest: jnp.swapaxes(jnp.concatenate([first[None], rest]), 0, 1),
-                record(e, state), recs)
+                video(e, state), recs["video"])
         return out
 
     return rollout

@@ -41,6 +41,7 @@ import numpy as np
 from common import io
 from common.cli import ConfigError, parse_config, to_dict
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.rollout import episode_success, scan_episodes
 from mjx_stretch.scripted import ScriptedController, grasp_point_action
 from train.dataset import TrajectoryDataset, make_dataset, save_dataset
 
@@ -202,46 +203,55 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
     horizon = env.config.episode_length
     act_size = env.action_size
 
-    def episode(key: jax.Array, source: jax.Array, std: jax.Array, rho: jax.Array,
-                sac_params: Any) -> dict[str, jax.Array]:
-        k_reset, k_noise0, k_run = jax.random.split(key, 3)
-        state = env.reset(k_reset)
-        f0 = env.trajectory_features(state)
-        z0 = jax.random.normal(k_noise0, (act_size,))
+    def policy_one(z: jax.Array, state: Any, k: jax.Array, source: jax.Array,
+                   std: jax.Array, rho: jax.Array, sac_params: Any
+                   ) -> tuple[jax.Array, jax.Array]:
+        """One episode's action: its source policy plus AR(1) noise ``z``."""
+        k_z, k_pol = jax.random.split(k)
+        z = rho * z + jp.sqrt(1.0 - rho**2) * jax.random.normal(k_z, (act_size,))
+        base = jp.where(source == 1, scripted.act(state), 0.0)
+        base = jp.where(source == 3, pusher.act(state), base)
+        if sac_policy is not None:
+            a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
+            base = jp.where(source == 2, a_sac, base)
+        return z, jp.clip(base + std * z, -1.0, 1.0)
 
-        def step(carry: tuple, k: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
-            state, z = carry
-            k_z, k_pol = jax.random.split(k)
-            z = rho * z + jp.sqrt(1.0 - rho**2) * jax.random.normal(k_z, (act_size,))
-            base = jp.where(source == 1, scripted.act(state), 0.0)
-            base = jp.where(source == 3, pusher.act(state), base)
-            if sac_policy is not None:
-                a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
-                base = jp.where(source == 2, a_sac, base)
-            action = jp.clip(base + std * z, -1.0, 1.0)
-            nxt = env.step(state, action)
-            f = env.trajectory_features(nxt)
-            out = {
-                "obs": nxt.obs, "actions": action, "qpos": f["qpos"], "cup_pos": f["cup_pos"],
-                "cup_up": f["cup_up"], "gripper_pos": f["gripper_pos"],
-                "grasped": f["grasped"], "success": nxt.metrics["success"],
-                "done": nxt.done, "unstable": nxt.metrics["unstable"],
-            }
-            for name, v in nxt.metrics.items():
-                if name.startswith("reward/"):
-                    out["reward_" + name[len("reward/"):]] = v
-            return (nxt, z), out
+    def record(nxt: Any, action: jax.Array) -> dict[str, jax.Array]:
+        f = jax.vmap(env.trajectory_features)(nxt)
+        out = {
+            "obs": nxt.obs, "actions": action, "qpos": f["qpos"], "cup_pos": f["cup_pos"],
+            "cup_up": f["cup_up"], "gripper_pos": f["gripper_pos"],
+            "grasped": f["grasped"], "success": nxt.metrics["success"],
+            "done": nxt.done, "unstable": nxt.metrics["unstable"],
+        }
+        for name, v in nxt.metrics.items():
+            if name.startswith("reward/"):
+                out["reward_" + name[len("reward/"):]] = v
+        return out
 
-        _, traj = jax.lax.scan(step, (state, z0), jax.random.split(k_run, horizon))
+    def episodes(keys: jax.Array, source: jax.Array, std: jax.Array, rho: jax.Array,
+                 sac_params: Any) -> dict[str, jax.Array]:
+        k_reset, k_noise0, k_run = jax.vmap(lambda k: jax.random.split(k, 3), out_axes=1)(keys)
+        state = jax.vmap(env.reset)(k_reset)
+        f0 = jax.vmap(env.trajectory_features)(state)
+        z0 = jax.vmap(lambda k: jax.random.normal(k, (act_size,)))(k_noise0)
+        step_keys = jp.swapaxes(jax.vmap(lambda k: jax.random.split(k, horizon))(k_run), 0, 1)
+
+        def act(z: jax.Array, s: Any, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+            return jax.vmap(policy_one, in_axes=(0, 0, 0, 0, 0, 0, None))(
+                z, s, k, source, std, rho, sac_params)
+
+        _, recs = scan_episodes(env, state, step_keys, act, record, carry=z0)
+        traj = jax.tree.map(lambda x: jp.swapaxes(x, 0, 1), recs)  # [B, T, ...]
         first = {"obs": state.obs, "qpos": f0["qpos"], "cup_pos": f0["cup_pos"],
                  "cup_up": f0["cup_up"], "gripper_pos": f0["gripper_pos"],
                  "grasped": f0["grasped"]}
         for k, v in first.items():
-            traj[k] = jp.concatenate([v[None], traj[k]], axis=0)
+            traj[k] = jp.concatenate([v[:, None], traj[k]], axis=1)
         traj["goal_pos"] = f0["goal_pos"]
         return traj
 
-    return jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None)))
+    return jax.jit(episodes)
 
 
 def collect(cfg: CollectConfig, log: Callable[[str], None] = print,
@@ -312,7 +322,7 @@ def summarize(ds: TrajectoryDataset) -> dict[str, Any]:
         moved = np.linalg.norm(a["cup_pos"][m, -1, :2] - a["cup_pos"][m, 0, :2], axis=-1) > 0.02
         out[name] = {
             "n": int(m.sum()),
-            "success_final": float(a["success"][m, -1].mean()),
+            "success_final": float(episode_success(a["success"][m], a["done"][m]).mean()),
             "knocked_over": float((a["cup_up"][m, :, 2].min(axis=1) < 0.5).mean()),
             "lifted": float(lifted.mean()),
             "cup_moved": float(moved.mean()),
