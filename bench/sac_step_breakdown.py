@@ -101,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     # The throughput bench's sizing (replay full from its second epoch), so rows compare.
     cfg = sac_throughput.sac_config(sac_throughput.BenchConfig(sac=bench.sac, env=bench.env),
                                     env)
-    steps = sac._steps_per_epoch(cfg)
+    steps = sac.steps_per_epoch(cfg)
     u = cfg.grad_updates_per_step
     E = cfg.num_envs
     dev = jax.devices()

@@ -130,7 +130,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
 
     The baseline trains on the hand-coded reward expressed as a learned reward with
     blend (1, 0); every RLHF run swaps in its own reward params. Valid when the SAC
-    configs differ only in schedule (see `train.sac._reschedule`); else ``None``.
+    configs differ only in schedule (see `train.sac.reschedule`); else ``None``.
     """
     from study import rlhf
 
@@ -138,7 +138,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
     try:
         trainer = sac.make_trainer(env, cfg.rlhf_sac)
         for other in (cfg.baseline_sac, cfg.finetune_sac):
-            sac._check_trainer_fits(sac._reschedule(trainer, env, other), env, other)
+            sac.check_trainer_fits(sac.reschedule(trainer, env, other), env, other)
     except ValueError as e:
         _log(f"SAC configs differ beyond their schedule, one program each ({e})")
         return None

@@ -3,7 +3,7 @@ layout section lists what the tree holds.
 
 The layers, bottom to top (docs/ARCHITECTURE.md): common -> mjx_stretch -> models ->
 train -> eval -> study.  A module may import its own package and those below it,
-never one above; inside train, RL (sac, run_dir, distributed) knows nothing of human
+never one above; inside train, RL (sac/, run_dir, distributed) knows nothing of human
 feedback or reward training.  No module imports, even inside a function, a module
 that imports it back.
 """
@@ -17,6 +17,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 LAYERS = ["common", "mjx_stretch", "models", "train", "eval", "study"]
 RL = {"train.sac", "train.run_dir", "train.distributed", "train.toy_envs"}
+RL_PACKAGES = ("train.sac",)  # and every module inside them (train.sac.config, ...)
 
 
 def _modules() -> dict[str, Path]:
@@ -89,9 +90,15 @@ def test_no_import_goes_up_a_layer():
     assert not up, "imports that go up a layer:\n  " + "\n  ".join(up)
 
 
+def _rl(module: str) -> bool:
+    return module in RL or module.startswith(tuple(f"{p}." for p in RL_PACKAGES))
+
+
 def test_rl_knows_nothing_of_feedback_or_reward_training():
-    bad = [f"{m} -> {d}" for m, deps in _graph().items() if m in RL
-           for d in sorted(deps) if d.startswith("train.") and d not in RL]
+    graph = _graph()
+    assert {"train.sac.config", "train.sac.loop"} <= {m for m in graph if _rl(m)}
+    bad = [f"{m} -> {d}" for m, deps in graph.items() if _rl(m)
+           for d in sorted(deps) if d.startswith("train.") and not _rl(d)]
     assert not bad, "\n  ".join(bad)
 
 

@@ -1,4 +1,4 @@
-"""The SAC loop (train/sac.py) and its run directories (train/run_dir.py), on CPU.
+"""The SAC loop (train/sac/) and its run directories (train/run_dir.py), on CPU.
 
 Everything runs on the toy point-mass env (train/toy_envs.py), which is not the cup
 task: the loop must work with any brax env.  Sizes are tiny because CI has two
@@ -517,7 +517,7 @@ def test_resume_needs_only_the_run_dir(tmp_path):
 
     started, _ = baseline.parse_args(["--preset=gpu", "--sac.batch_size=384",
                                       "--env.episode_length=60", "--eval_episodes=77"])
-    desc = sac._run_description(
+    desc = sac.run_description(
         CupPlacementEnv(started.env), started.sac,
         {"command": "study.baseline", "preset": "gpu",
          "baseline": {"eval_episodes": 77, "eval_seed": started.eval_seed}})

@@ -1,0 +1,137 @@
+"""`SACConfig`, the config of a SAC run, with its presets, and the names of the
+fields that set a run's schedule or its networks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+
+# --------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Everything that defines a SAC run (all fields are command-line overridable).
+
+    A training step is one env step of all ``num_envs`` envs followed by
+    ``grad_updates_per_step`` SGD steps on minibatches of ``batch_size``; so the
+    replay ratio is ``grad_updates_per_step * batch_size / num_envs`` samples per
+    collected transition.  The run is split into ``num_evals`` jitted epochs, each
+    followed by an evaluation, a metrics record and a progress line.
+    """
+
+    num_envs: int = 16
+    num_timesteps: int = 30_000
+    episode_length: int | None = None  # None: the env's config.episode_length
+    batch_size: int = 256
+    grad_updates_per_step: int = 4
+    learning_rate: float = 3e-4
+    alpha_learning_rate: float = 3e-4
+    init_alpha: float = 1.0
+    discounting: float = 0.97
+    reward_scaling: float = 1.0
+    tau: float = 0.005
+    min_replay_size: int = 1024  # no SGD until this many transitions are stored
+    max_replay_size: int = 100_000
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    layer_norm: bool = False  # LayerNorm in policy and Q MLPs (steadier at high replay ratio)
+    normalize_observations: bool = True
+    seed: int = 0
+    num_evals: int = 10  # epochs; one evaluation after each
+    eval_episodes: int = 64
+    deterministic_eval: bool = True
+    checkpoint_every: int = 1  # epochs between checkpoints; the last epoch is always saved
+    keep_checkpoints: int = 3
+    checkpoint_replay: bool = True  # save replay buffer + env states (exact resume)
+
+    def validate(self, num_devices: int = 1) -> None:
+        """Refuse configs the loop cannot run, with the reason."""
+        problems = []
+        for name in ("num_envs", "num_timesteps", "batch_size", "grad_updates_per_step",
+                     "max_replay_size", "num_evals", "eval_episodes", "checkpoint_every"):
+            if getattr(self, name) <= 0:
+                problems.append(f"{name} must be positive (got {getattr(self, name)})")
+        if self.num_envs % num_devices:
+            problems.append(f"num_envs={self.num_envs} is not divisible by {num_devices} "
+                            "devices")
+        if self.batch_size % num_devices:
+            problems.append(f"batch_size={self.batch_size} is not divisible by {num_devices} "
+                            "devices")
+        if self.num_envs > 0 and self.batch_size > 0 and (
+            self.num_envs % self.batch_size and self.batch_size % self.num_envs
+        ):
+            problems.append(
+                f"batch_size={self.batch_size} and num_envs={self.num_envs}: one must divide "
+                "the other (the replay samples evenly across envs)"
+            )
+        if self.max_replay_size < self.num_envs:
+            problems.append(f"max_replay_size={self.max_replay_size} < num_envs={self.num_envs}")
+        cap = (self.max_replay_size // max(self.num_envs, 1)) * self.num_envs
+        if self.min_replay_size > cap:
+            problems.append(f"min_replay_size={self.min_replay_size} > replay capacity {cap}")
+        if self.num_timesteps >= 2**31 - 2**24:
+            problems.append("num_timesteps must stay below 2**31 (int32 step counters)")
+        if not 0.0 < self.tau <= 1.0:
+            problems.append(f"tau must be in (0, 1] (got {self.tau})")
+        if self.init_alpha <= 0:
+            problems.append(f"init_alpha must be positive (got {self.init_alpha})")
+        if self.episode_length is not None and self.episode_length <= 0:
+            problems.append(f"episode_length must be positive (got {self.episode_length})")
+        for name in ("learning_rate", "alpha_learning_rate", "reward_scaling"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                problems.append(f"{name} must be a positive number (got {v})")
+        if not (math.isfinite(self.discounting) and 0.0 < self.discounting <= 1.0):
+            problems.append(f"discounting must be in (0, 1] (got {self.discounting})")
+        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
+            problems.append(f"hidden_sizes must be one or more positive widths (got "
+                            f"{tuple(self.hidden_sizes)})")
+        if problems:
+            raise ValueError("invalid SACConfig: " + "; ".join(problems))
+
+
+def cpu_preset() -> SACConfig:
+    """CI-sized: 16 envs, ~25k steps; about a minute at ~700 cup-env steps/s."""
+    return SACConfig(
+        num_envs=16, num_timesteps=24_576, batch_size=256, grad_updates_per_step=2,
+        min_replay_size=1024, max_replay_size=32_768, hidden_sizes=(128, 128),
+        num_evals=4, eval_episodes=16, checkpoint_every=2,
+    )
+
+
+def gpu_preset() -> SACConfig:
+    """One H100, ~10 minutes: 1024 envs, replay ratio 8 (8 x 1024 samples per 1024 new).
+
+    Sized so one batched env step and its 8 updates take similar time.
+    """
+    return SACConfig(
+        num_envs=1024, num_timesteps=12_000_000, batch_size=1024, grad_updates_per_step=8,
+        learning_rate=3e-4, discounting=0.97, reward_scaling=1.0, min_replay_size=32_768,
+        max_replay_size=2_097_152, hidden_sizes=(256, 256, 256), layer_norm=True,
+        num_evals=20, eval_episodes=512, checkpoint_every=5,
+    )
+
+
+def tiny_preset() -> SACConfig:
+    """Smoke tests: seconds on a CPU."""
+    return SACConfig(
+        num_envs=4, num_timesteps=512, batch_size=32, grad_updates_per_step=1,
+        min_replay_size=64, max_replay_size=1024, hidden_sizes=(16, 16), num_evals=2,
+        eval_episodes=4,
+    )
+
+
+PRESETS: dict[str, Callable[[], SACConfig]] = {
+    "cpu": cpu_preset, "gpu": gpu_preset, "tiny": tiny_preset,
+}
+
+
+# Fields that change how long a run is, not what its compiled programs compute.
+_SCHEDULE_FIELDS = ("num_timesteps", "num_evals", "seed", "checkpoint_every",
+                    "keep_checkpoints", "checkpoint_replay")
+
+
+_NETWORK_FIELDS = ("hidden_sizes", "layer_norm", "normalize_observations")

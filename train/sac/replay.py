@@ -1,0 +1,80 @@
+"""The env-major replay buffer: inserts and samples that never cross devices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+from brax.training import types as brax_types
+from jax.flatten_util import ravel_pytree
+
+Transition = brax_types.Transition
+
+
+@flax.struct.dataclass
+class ReplayState:
+    """Env-major ring buffer: ``data[t, e]`` is env e's transition at its t-th row."""
+
+    data: jax.Array  # [rows, num_envs, width] float32, sharded on the env axis
+    position: jax.Array  # int32, next row to write
+    size: jax.Array  # int32, filled rows
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvMajorReplay:
+    """Uniform replay stored per env, so inserts and samples never cross devices.
+
+    brax's ``UniformSamplingQueue`` keeps one flat ``[size, width]`` array; with the
+    env batch sharded, its ``dynamic_update_slice`` insert and global random gather
+    would move data between devices every step.  Here row ``t`` holds one step of
+    every env (``[rows, num_envs, width]``, env axis sharded).  A minibatch is
+    stratified over fixed env groups: with ``G = min(num_envs, batch)`` groups of
+    ``num_envs / G`` envs, each group contributes ``batch / G`` samples drawn
+    uniformly from its own rows.  Every env holds the same number of transitions,
+    so each sample is still uniform over the buffer, each device only reads its own
+    shard, and the draws do not depend on the number of devices.
+    """
+
+    rows: int
+    num_envs: int
+    width: int
+    batch_size: int
+    updates: int
+    unravel: Callable[[jax.Array], Transition]
+
+    @property
+    def groups(self) -> int:
+        return min(self.num_envs, self.batch_size)
+
+    def init(self) -> ReplayState:
+        return ReplayState(
+            data=jnp.zeros((self.rows, self.num_envs, self.width), jnp.float32),
+            position=jnp.zeros((), jnp.int32),
+            size=jnp.zeros((), jnp.int32),
+        )
+
+    def insert(self, state: ReplayState, transitions: Transition) -> ReplayState:
+        flat = jax.vmap(lambda t: ravel_pytree(t)[0])(transitions).astype(jnp.float32)
+        data = jax.lax.dynamic_update_index_in_dim(state.data, flat, state.position, axis=0)
+        return ReplayState(
+            data=data,
+            position=(state.position + 1) % self.rows,
+            size=jnp.minimum(state.size + 1, self.rows),
+        )
+
+    def sample(self, state: ReplayState, key: jax.Array) -> Transition:
+        """``updates`` minibatches of ``batch_size``: leaves ``[updates, batch, ...]``."""
+        g = self.groups
+        per_group_envs = self.num_envs // g
+        k = self.batch_size // g
+        k_t, k_e = jax.random.split(key)
+        rows = jax.random.randint(k_t, (g, self.updates, k), 0, jnp.maximum(state.size, 1))
+        envs = jax.random.randint(k_e, (g, self.updates, k), 0, per_group_envs)
+        grouped = state.data.reshape(self.rows, g, per_group_envs, self.width)
+        picked = jax.vmap(lambda d, t, e: d[t, e], in_axes=(1, 0, 0))(grouped, rows, envs)
+        flat = jnp.swapaxes(picked, 0, 1).reshape(self.updates, self.batch_size, self.width)
+        return jax.vmap(jax.vmap(self.unravel))(flat)

@@ -1,0 +1,471 @@
+"""The trainer: the jitted init/epoch/eval programs of one (env, config, mesh), the
+state they carry, the memory check made before compiling them, and the reuse of a
+trainer for a run of another length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.envs.wrappers import training as brax_wrappers
+from brax.training import acting, gradients
+from brax.training.acme import running_statistics
+from brax.training.agents.sac import losses as sac_losses
+from brax.training.agents.sac import networks as sac_networks
+from jax.flatten_util import ravel_pytree
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from mjx_stretch import rollout as ro
+from train import run_dir as rd
+from train.sac.config import _SCHEDULE_FIELDS, SACConfig
+from train.sac.networks import (
+    PolicyFn,
+    PyTree,
+    init_normalizer,
+    make_networks,
+    make_policy_fn,
+    with_random_switch,
+)
+from train.sac.replay import EnvMajorReplay, ReplayState, Transition
+
+
+# --------------------------------------------------------------------------------------
+# State records
+# --------------------------------------------------------------------------------------
+@flax.struct.dataclass
+class TrainingState:
+    """Learner state; replicated across devices."""
+
+    policy_params: PyTree
+    policy_opt_state: PyTree
+    q_params: PyTree
+    target_q_params: PyTree
+    q_opt_state: PyTree
+    log_alpha: jax.Array
+    alpha_opt_state: PyTree
+    normalizer: running_statistics.RunningStatisticsState
+    env_steps: jax.Array  # int32, transitions collected (all envs)
+    grad_steps: jax.Array  # int32, SGD steps applied
+    epoch: jax.Array  # int32, epochs completed
+
+
+@flax.struct.dataclass
+class RunState:
+    """Everything an epoch carries: the whole state of a run."""
+
+    training: TrainingState
+    env_state: Any
+    replay: ReplayState
+    key: jax.Array
+
+
+# --------------------------------------------------------------------------------------
+# The trainer: compiled functions for one (env, config, mesh)
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The jitted functions of a run, built once per (env, config, devices).
+
+    Holding one lets a caller train again with other reward params (e.g. each round
+    of RLHF) without recompiling: reward params are an argument of every function.
+    ``_compiled`` memoises ahead-of-time compilations per reward-params shape.
+    """
+
+    env: Any
+    config: SACConfig  # episode_length resolved
+    mesh: Mesh
+    networks: sac_networks.SACNetworks
+    policy_fn: PolicyFn
+    steps_per_epoch: int
+    init: Callable[[jax.Array, PyTree], RunState]
+    epoch: Callable[[RunState, PyTree], tuple[RunState, dict[str, Any]]]
+    evaluate: Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
+    state_sharding: Any
+    abstract_state: RunState  # shapes, dtypes and shardings of a run's state
+    _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def num_epochs(self) -> int:
+        return self.config.num_evals
+
+    @property
+    def total_steps(self) -> int:
+        return self.config.num_evals * self.steps_per_epoch * self.config.num_envs
+
+    def evaluation(self, params: PyTree, reward_params: PyTree, n_episodes: int, seed: int,
+                   random: bool = False) -> ro.EvalResult:
+        """`EvalResult` of ``n_episodes`` with the run's compiled eval program (no new
+        compilation): the policy ``params`` = (normaliser, policy), or with
+        ``random=True`` the uniform-random reference policy."""
+        eval_params = (jnp.float32(1.0 if random else 0.0), params)
+        fn, _ = self.compiled("evaluate", eval_params, reward_params, jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
+        merged, _ = ro.run_rollouts(fn, eval_params, reward_params, n_episodes, seed)
+        res = ro.summarize(merged, deterministic=self.config.deterministic_eval and not random,
+                           seed=seed, episode_length=int(self.config.episode_length))
+        return dataclasses.replace(res, wall_s=time.perf_counter() - t0)
+
+    def compiled(self, name: str, *args: Any) -> tuple[Any, float]:
+        """AOT-compiled ``name`` for these argument shapes, and seconds spent compiling.
+
+        Arguments may be arrays or ``jax.ShapeDtypeStruct``s (see `precompile`).
+        """
+        sig = _signature(name, args)
+        if sig not in self._compiled:
+            t0 = time.perf_counter()
+            self._compiled[sig] = getattr(self, name).lower(*args).compile()
+            return self._compiled[sig], time.perf_counter() - t0
+        return self._compiled[sig], 0.0
+
+    def precompile(self, reward_params: PyTree) -> float:
+        """Compile init, epoch and evaluation ahead of time; returns the seconds spent.
+
+        Compiling up front keeps compilation out of every epoch's steps/s.  (Compiling
+        the three in threads was tried: on a 2-core CPU it was 4x slower.)
+        """
+        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        ts = self.abstract_state.training
+        eval_params = (jax.ShapeDtypeStruct((), jnp.float32), (ts.normalizer, ts.policy_params))
+        jobs = [("init", (key, reward_params)),
+                ("epoch", (self.abstract_state, reward_params)),
+                ("evaluate", (eval_params, reward_params, key))]
+        return sum(self.compiled(name, *args)[1] for name, args in jobs)
+
+
+def _signature(name: str, args: Any) -> tuple:
+    """Memo key: the program and its arguments' tree structure, shapes and dtypes."""
+    def leaf(x: Any) -> tuple:
+        if hasattr(x, "shape") and hasattr(x, "dtype"):
+            return tuple(x.shape), str(x.dtype)
+        return tuple(np.shape(x)), str(jnp.result_type(x))
+
+    return name, jax.tree.structure(args), tuple(leaf(x) for x in jax.tree.leaves(args))
+
+
+class TooLargeError(ValueError):
+    """A config whose arrays cannot fit the devices' memory (refused before compiling)."""
+
+
+def _available_bytes(device: Any) -> int | None:
+    """Memory one device may allocate: its allocator's limit (GPU), else the host's
+    available memory (CPU devices share it)."""
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # some backends do not implement memory_stats
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
+
+
+def estimate_memory(env: Any, config: SACConfig) -> dict[str, int]:
+    """A lower bound, in bytes, on what a run holds at once: the replay buffer, the
+    env batch (twice: a step's input and output) and the evaluation batch.  Networks,
+    optimiser state and XLA's temporaries come on top."""
+    obs, act = int(env.observation_size), int(env.action_size)
+    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(
+        jax.eval_shape(env.reset, jax.random.PRNGKey(0))))
+    rows = config.max_replay_size // max(config.num_envs, 1)
+    out = {"replay": rows * config.num_envs * (2 * obs + act + 4) * 4,
+           "env_states": 2 * config.num_envs * per_env,
+           "eval_states": config.eval_episodes * per_env}
+    out["total"] = sum(out.values())
+    return out
+
+
+def check_memory(env: Any, config: SACConfig, devices: Any = None) -> None:
+    """Refuse (`TooLargeError`, with the estimate) a run whose arrays alone exceed the
+    memory there is: otherwise it compiles for minutes and dies in an allocator."""
+    devices = list(jax.devices() if devices is None else devices)
+    est = estimate_memory(env, config)
+    on_host = devices[0].platform == "cpu"
+    need = est["total"] if on_host else est["total"] / len(devices)
+    have = _available_bytes(devices[0])
+    if have is not None and need > have:
+        gib = 2.0**30
+        where = "the host" if on_host else f"each of {len(devices)} {devices[0].device_kind}"
+        raise TooLargeError(
+            f"this run needs at least {need / gib:.1f} GiB (replay {est['replay'] / gib:.1f}, "
+            f"env states {est['env_states'] / gib:.1f}, eval {est['eval_states'] / gib:.1f}) "
+            f"where {where} has {have / gib:.1f} GiB free: lower num_envs, max_replay_size "
+            "or eval_episodes")
+
+
+def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
+    """Build the jitted init/epoch/eval functions of SAC on ``env``.
+
+    ``env`` is any unbatched brax ``Env``; it is wrapped here with brax's training
+    wrappers (vmap, episode length, auto-reset).
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    mesh = Mesh(np.array(devices), ("data",))
+    config = dataclasses.replace(
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length)
+    )
+    config.validate(len(devices))
+    check_memory(env, config, devices)
+    obs_size, act_size = env.observation_size, env.action_size
+    if not isinstance(obs_size, int):
+        raise NotImplementedError("SAC here needs a flat observation vector")
+    E, T = config.num_envs, config.episode_length
+    epoch_steps = steps_per_epoch(config)
+
+    networks = make_networks(obs_size, act_size, config)
+    policy_fn = make_policy_fn(networks)
+    make_policy = sac_networks.make_inference_fn(networks)
+    policy_opt = optax.adam(config.learning_rate)
+    q_opt = optax.adam(config.learning_rate)
+    alpha_opt = optax.adam(config.alpha_learning_rate)
+    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
+        networks, reward_scaling=config.reward_scaling, discounting=config.discounting,
+        action_size=act_size,
+    )
+    alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_opt, pmap_axis_name=None)
+    critic_update = gradients.gradient_update_fn(critic_loss, q_opt, pmap_axis_name=None)
+    actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=None)
+
+    zeros_obs = jnp.zeros((obs_size,), jnp.float32)
+    dummy = Transition(
+        observation=zeros_obs, action=jnp.zeros((act_size,), jnp.float32),
+        reward=jnp.zeros((), jnp.float32), discount=jnp.zeros((), jnp.float32),
+        next_observation=zeros_obs,
+        extras={"state_extras": {"truncation": jnp.zeros((), jnp.float32)}, "policy_extras": {}},
+    )
+    flat_dummy, unravel = ravel_pytree(dummy)
+    replay = EnvMajorReplay(
+        rows=config.max_replay_size // E, num_envs=E, width=int(flat_dummy.shape[0]),
+        batch_size=config.batch_size, updates=config.grad_updates_per_step, unravel=unravel,
+    )
+
+    replicated = NamedSharding(mesh, P())
+    batch_sh = NamedSharding(mesh, P("data"))
+    minibatch_sh = NamedSharding(mesh, P(None, "data"))
+
+    def wrapped_env(reward_params: PyTree) -> Any:
+        return brax_wrappers.wrap(ro.bind_reward_params(env, reward_params), episode_length=T)
+
+    def shard_envs(tree: PyTree) -> PyTree:
+        return jax.tree.map(
+            lambda x: jax.lax.with_sharding_constraint(x, batch_sh)
+            if x.ndim and x.shape[0] == E else x, tree)
+
+    # ---- init --------------------------------------------------------------------
+    def init(key: jax.Array, reward_params: PyTree) -> RunState:
+        key, k_pol, k_q, k_env = jax.random.split(key, 4)
+        policy_params = networks.policy_network.init(k_pol)
+        q_params = networks.q_network.init(k_q)
+        log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
+        zero = jnp.zeros((), jnp.int32)
+        training = TrainingState(
+            policy_params=policy_params, policy_opt_state=policy_opt.init(policy_params),
+            q_params=q_params, target_q_params=q_params, q_opt_state=q_opt.init(q_params),
+            log_alpha=log_alpha, alpha_opt_state=alpha_opt.init(log_alpha),
+            normalizer=init_normalizer(obs_size), env_steps=zero, grad_steps=zero, epoch=zero,
+        )
+        env_state = shard_envs(wrapped_env(reward_params).reset(jax.random.split(k_env, E)))
+        return RunState(training=training, env_state=env_state, replay=replay.init(), key=key)
+
+    # ---- one SGD step (brax's, with pmap_axis_name=None: XLA does the all-reduce) --
+    def sgd_step(carry: tuple[TrainingState, jax.Array], batch: Transition):
+        ts, key = carry
+        key, k_alpha, k_critic, k_actor = jax.random.split(key, 4)
+        a_loss, log_alpha, alpha_state = alpha_update(
+            ts.log_alpha, ts.policy_params, ts.normalizer, batch, k_alpha,
+            optimizer_state=ts.alpha_opt_state)
+        alpha = jnp.exp(ts.log_alpha)
+        c_loss, q_params, q_state = critic_update(
+            ts.q_params, ts.policy_params, ts.normalizer, ts.target_q_params, alpha, batch,
+            k_critic, optimizer_state=ts.q_opt_state)
+        p_loss, policy_params, policy_state = actor_update(
+            ts.policy_params, ts.normalizer, ts.q_params, alpha, batch, k_actor,
+            optimizer_state=ts.policy_opt_state)
+        target = jax.tree.map(lambda t, q: t * (1 - config.tau) + q * config.tau,
+                              ts.target_q_params, q_params)
+        ts = ts.replace(
+            policy_params=policy_params, policy_opt_state=policy_state, q_params=q_params,
+            target_q_params=target, q_opt_state=q_state, log_alpha=log_alpha,
+            alpha_opt_state=alpha_state, grad_steps=ts.grad_steps + 1)
+        losses = {"critic_loss": c_loss, "actor_loss": p_loss, "alpha_loss": a_loss,
+                  "alpha": jnp.exp(log_alpha)}
+        return (ts, key), losses
+
+    # ---- one training step: env step, insert, SGD -----------------------------------
+    def train_step(env: Any, state: RunState, _: Any) -> tuple[RunState, dict[str, Any]]:
+        ts = state.training
+        key, k_act, k_sample, k_sgd = jax.random.split(state.key, 4)
+        policy = make_policy((ts.normalizer, ts.policy_params), deterministic=False)
+        env_state, tr = acting.actor_step(env, state.env_state, policy, k_act,
+                                          extra_fields=("truncation",))
+        env_state = shard_envs(env_state)
+        tr = tr._replace(reward=tr.reward.astype(jnp.float32),
+                         discount=tr.discount.astype(jnp.float32))
+        normalizer = ts.normalizer
+        if config.normalize_observations:
+            normalizer = running_statistics.update(normalizer, tr.observation)
+        buf = replay.insert(state.replay, tr)
+        ts = ts.replace(normalizer=normalizer, env_steps=ts.env_steps + E)
+
+        # No SGD until the buffer is warm. A lax.cond, not a where over the whole
+        # learner state: the where kept the old state alive across the SGD scan, about
+        # 160 extra copies and selects every step (3% of the GPU preset's throughput
+        # on an H100), and computed the cold steps' updates only to drop them.
+        warm = buf.size * E >= config.min_replay_size
+
+        def run_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
+            batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, minibatch_sh),
+                                 replay.sample(buf, k_sample))
+            (ts, _), losses = jax.lax.scan(sgd_step, (ts, k_sgd), batch)
+            return ts, losses
+
+        def skip_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
+            shapes = jax.eval_shape(run_sgd, ts)[1]
+            return ts, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        ts, losses = jax.lax.cond(warm, run_sgd, skip_sgd, ts)
+
+        done = env_state.done.astype(jnp.float32)
+        step_m: dict[str, Any] = {
+            "train/reward": jnp.mean(tr.reward),
+            **{f"train/{k}": jnp.mean(v.astype(jnp.float32))
+               for k, v in env_state.metrics.items()},
+            "episodes": jnp.sum(done),
+            "episode_return_sum": jnp.sum(done * env_state.info["episode_metrics"]["sum_reward"]),
+            **{f"final_sum/{k}": jnp.sum(done * v.astype(jnp.float32))
+               for k, v in env_state.metrics.items()},
+            "warm": warm.astype(jnp.float32),
+            **{k: jnp.mean(v) for k, v in losses.items()},
+        }
+        bad = {k: jnp.any(~jnp.isfinite(v)) & warm for k, v in losses.items() if k != "alpha"}
+        bad["reward"] = jnp.any(~jnp.isfinite(tr.reward))
+        bad["observation"] = jnp.any(~jnp.isfinite(tr.next_observation))
+        step_m["bad"] = bad
+        return RunState(training=ts, env_state=env_state, replay=buf, key=key), step_m
+
+    # ---- one epoch -------------------------------------------------------------------
+    def epoch(state: RunState, reward_params: PyTree) -> tuple[RunState, dict[str, Any]]:
+        env_ = wrapped_env(reward_params)
+        state, m = jax.lax.scan(lambda s, x: train_step(env_, s, x), state, None,
+                                length=epoch_steps)
+        warm = m.pop("warm")
+        bad = m.pop("bad")
+        out: dict[str, Any] = {}
+        n_warm = jnp.sum(warm)
+        for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha"):
+            v = m.pop(k)
+            out[k] = jnp.where(n_warm > 0, jnp.sum(jnp.where(warm > 0, v, 0.0)) /
+                               jnp.maximum(n_warm, 1), jnp.nan)
+        for k, v in m.items():
+            out[k] = jnp.sum(v) if k == "episodes" or k.startswith(("final_sum/", "episode_"))\
+                else jnp.mean(v)
+        steps = jnp.arange(epoch_steps)
+        out["first_bad"] = {k: jnp.where(jnp.any(b), jnp.min(jnp.where(b, steps, epoch_steps)),
+                                         -1) for k, b in bad.items()}
+        ts = state.training
+        out["params_finite"] = jnp.all(jnp.stack([
+            jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(
+                (ts.policy_params, ts.q_params, ts.target_q_params, ts.log_alpha))]))
+        out["warm_steps"] = n_warm
+        out["buffer_size"] = state.replay.size * E
+        state = state.replace(training=ts.replace(epoch=ts.epoch + 1))
+        return state, out
+
+    # ---- shardings ---------------------------------------------------------------------
+    abstract = jax.eval_shape(init, jax.random.PRNGKey(0), ro.reward_params_of(env))
+
+    def leaf_sharding(x: Any) -> NamedSharding:
+        return batch_sh if x.ndim and x.shape[0] == E else replicated
+
+    state_sharding = RunState(
+        training=jax.tree.map(lambda _: replicated, abstract.training),
+        env_state=jax.tree.map(leaf_sharding, abstract.env_state),
+        replay=ReplayState(data=NamedSharding(mesh, P(None, "data")), position=replicated,
+                           size=replicated),
+        key=replicated,
+    )
+    rollout = ro.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
+                              config.deterministic_eval, mesh=mesh)
+    return Trainer(
+        env=env, config=config, mesh=mesh, networks=networks, policy_fn=policy_fn,
+        steps_per_epoch=epoch_steps,
+        init=jax.jit(init, in_shardings=(replicated, replicated), out_shardings=state_sharding),
+        epoch=jax.jit(epoch, in_shardings=(state_sharding, replicated),
+                      out_shardings=(state_sharding, replicated), donate_argnums=(0,)),
+        evaluate=jax.jit(rollout, in_shardings=(replicated, replicated, replicated),
+                         out_shardings=replicated),
+        state_sharding=state_sharding,
+        abstract_state=jax.tree.map(
+            lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+            abstract, state_sharding),
+    )
+
+
+def policy_params(state: RunState) -> tuple[Any, Any]:
+    """(normaliser, policy params): what ``policy_fn`` and checkpoints' 'policy' hold."""
+    return state.training.normalizer, state.training.policy_params
+
+
+def steps_per_epoch(config: SACConfig) -> int:
+    """Env steps per epoch: the run's steps over its evaluations, rounded up."""
+    return -(-config.num_timesteps // (config.num_evals * config.num_envs))
+
+
+def reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
+    """The same compiled trainer for a run of another length, where that is sound.
+
+    A run that differs only in `_SCHEDULE_FIELDS` and has the same ``steps_per_epoch``
+    runs the very same programs (e.g. a 3.5M-step baseline and 2M-step RLHF runs of
+    489 steps an epoch), so it shares the trainer's compilations.
+    """
+    resolved = dataclasses.replace(
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length))
+    if resolved == trainer.config:
+        return trainer
+    same_programs = dataclasses.replace(
+        resolved, **{f: getattr(trainer.config, f) for f in _SCHEDULE_FIELDS})
+    if same_programs == trainer.config and steps_per_epoch(resolved) == trainer.steps_per_epoch:
+        resolved.validate(trainer.mesh.devices.size)  # as make_trainer would
+        return dataclasses.replace(trainer, config=resolved)
+    return trainer  # check_trainer_fits names what differs
+
+
+def check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
+    """A reused trainer must have been built for this env class/config and SAC config.
+
+    Its compiled programs close over its own env (rebinding only reward params), so a
+    different env config or reward function class would silently train the wrong task.
+    """
+    resolved = dataclasses.replace(
+        config, episode_length=ro.resolve_episode_length(env, config.episode_length))
+    problems = []
+    if resolved != trainer.config:
+        diffs = rd.config_differences({"sac": dataclasses.asdict(trainer.config)},
+                                      {"sac": dataclasses.asdict(resolved)}, ["sac"])
+        problems.append("config differs: " + "; ".join(diffs))
+    if type(env) is not type(trainer.env):
+        problems.append(f"env is a {type(env).__name__}, trainer's a {type(trainer.env).__name__}")
+    elif getattr(env, "config", None) != getattr(trainer.env, "config", None):
+        problems.append("env config differs")
+    if type(getattr(env, "reward_fn", None)) is not type(getattr(trainer.env, "reward_fn", None)):
+        problems.append("reward function class differs")
+    if problems:
+        raise ValueError("the trainer was built for another setup: " + "; ".join(problems))
