@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -258,7 +259,6 @@ def test_bad_requests_are_refused_and_write_nothing(dataset: Path, store: Path) 
             (400, "labeller id must be", {**good, "labeller": "../../etc"}),
             (400, "labeller id must be", {**good, "labeller": ""}),
             (400, "shown_at", {**good, "shown_at": "yesterday"}),
-            (400, "in the future", {**good, "shown_at": "2999-01-01T00:00:00.000Z"}),
             (400, "revise must be", {**good, "revise": "yes"}),
         ]
         for status, needle, body in cases:
@@ -298,6 +298,99 @@ def test_bad_requests_are_refused_and_write_nothing(dataset: Path, store: Path) 
     recs = L.read_labels(store / "labels" / "human_carol.jsonl")
     assert [r.label for r in recs] == ["right", "tie"]
     assert [r.label for r in L.latest_per_pair(recs)] == ["tie"]
+
+
+def test_malformed_input_is_a_4xx_in_json(dataset: Path, store: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """What fuzzing found: each is a 4xx with a JSON message (no 500, no trace), and
+    nothing is stored."""
+    monkeypatch.setattr(S.LabelRequestHandler, "timeout", 1.0)
+    with running(dataset, store) as base:
+        url = f"{base}/api/answer"
+        nested = b'{"labeller": ' + b"[" * 5000 + b"]" * 5000 + b"}"
+        for raw, needle in ((nested, "nested too deeply"),
+                            (b'{"labeller": "\\ud800x"}', "lone surrogate")):
+            status, data, _ = call(url, "POST", raw=raw)
+            assert status == 400 and needle in data["error"], data
+        status, data, _ = raw_get(base, "/videos/" + "a" * 5000 + ".mp4")
+        assert status == 403 and b"not a video file name" in data
+        status, body, resp = raw_get(base, "/videos/t00001.mp4",
+                                     {"Range": "bytes=" + "9" * 5000 + "-"})
+        assert status == 200 and len(body) == (dataset / "videos" / "t00001.mp4").stat().st_size
+        host, port = base.removeprefix("http://").split(":")
+        for request, want in ((b"FOO /api/info HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n", 405),
+                              (b"GARBAGE\r\n\r\n", 400)):
+            with socket.create_connection((host, int(port)), timeout=5) as sock:
+                sock.sendall(request)
+                chunks = []
+                while chunk := sock.recv(65536):  # the server closes after an error
+                    chunks.append(chunk)
+                reply = b"".join(chunks).decode("utf-8", "replace")
+            head, _, body_text = reply.partition("\r\n\r\n")
+            assert head.split()[1] == str(want), reply
+            assert "application/json" in head and json.loads(body_text)["status"] == want
+            if want == 405:
+                assert "Allow: GET, HEAD, POST" in head
+        # a body that never arrives: the connection is dropped after the read timeout
+        with socket.create_connection((host, int(port)), timeout=10) as sock:
+            sock.sendall(b"POST /api/answer HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                         b"Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{")
+            t0 = time.monotonic()
+            assert sock.recv(65536) == b""  # closed, not answered
+            assert time.monotonic() - t0 < 8
+        assert call(f"{base}/api/info")[0] == 200  # and the server goes on
+        # the record's shown_at is the server's clock, whatever the page sends back
+        nxt = next_item(base, "erin")
+        it = nxt["item"]
+        body = {"labeller": "erin", "pair_id": it["pair_id"], "left": it["left"],
+                "right": it["right"], "label": "left", "shown_at": "2001-01-01T00:00:00.000Z"}
+        status, data, _ = call(url, "POST", body)
+        assert status == 200 and data["record"]["shown_at"] == nxt["shown_at"]
+        # a pairs server takes no ratings
+        status, data, _ = call(f"{base}/api/rating", "POST", {
+            "labeller": "erin", "traj_id": "t00000", "rating": 3, "shown_at": None})
+        assert status == 409 and "--mode=ratings" in data["error"]
+    assert [r.labeller for r in L.read_records(store / "labels")] == ["human:erin"]
+    assert not (store / "ratings").exists()
+
+
+def test_a_burst_of_answers_is_served_and_other_loopback_hosts_work(
+        dataset: Path, store: Path) -> None:
+    """200 labellers answering at once all get through (a listen backlog of 5 reset
+    most of them); a server bound to 127.0.0.2 accepts its own Host name."""
+    with running(dataset, store) as base:
+        pair = json.loads((dataset / "pairs.json").read_text())["pairs"][0]
+        results: list[int] = []
+
+        def one(i: int) -> None:
+            lid = f"crowd{i:03d}"
+            left, right = S.sides(f"human:{lid}", S.load_label_dataset(dataset).pair(
+                pair["pair_id"]))
+            try:
+                status, _, _ = call(f"{base}/api/answer", "POST", {
+                    "labeller": lid, "pair_id": pair["pair_id"], "left": left,
+                    "right": right, "label": "left", "shown_at": None})
+            except OSError as e:  # a reset connection
+                status = -1
+                print(e)
+            results.append(status)
+
+        threads = [threading.Thread(target=one, args=(i,)) for i in range(200)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert results.count(200) == 200, sorted(set(results))
+    server = S.make_server(S.ServerConfig(dataset=str(dataset), store=str(store),
+                                          host="127.0.0.2", port=0))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        status, _, _ = call(f"{server.url.rstrip('/')}/api/info")
+        assert status == 200
+    finally:
+        server.shutdown()
+        server.server_close()
 
 
 def test_paths_outside_the_dataset_are_refused(dataset: Path, tmp_path: Path) -> None:
@@ -420,8 +513,9 @@ def test_ratings_mode(dataset: Path, store: Path) -> None:
         assert next_item(base, "dave")["item"]["answer"] is None
         assert call(f"{base}/api/next?labeller=dave&item=t00000&after=t00001")[0] == 400
         assert call(f"{base}/api/next?labeller=dave&item=t99999")[0] == 404
-        # pair answers still work against a ratings-mode server (mode is the page's default)
-        assert next_item(base, "dave", mode="pairs")["item"]["pair_id"] == "p00000"
+        # a server collects what it was started for: no pairs from a ratings server
+        status, data, _ = call(f"{base}/api/next?labeller=dave&mode=pairs")
+        assert status == 409 and "--mode=pairs" in data["error"]
     rs = L.read_ratings(store / "ratings" / "human_dave.jsonl")
     assert [(r.traj_id, r.rating, r.labeller) for r in rs] == [("t00000", 4, "human:dave")]
 
@@ -484,6 +578,7 @@ def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path
                 **dict(zip(("left", "right"), S.sides("human:gina", S.Pair(
                     ids[0], "t00000", "t00001")), strict=True))}
         assert call(f"{base}/api/answer", "POST", body)[0] == 200
+    with running(ds, None, mode="ratings") as base:  # ratings: a server of their own
         rbody = {"labeller": "gina", "traj_id": "t00002", "rating": 5, "shown_at": None}
         assert call(f"{base}/api/rating", "POST", rbody)[0] == 200
     # every file in labels/ reads as one set: people and the simulated rater together

@@ -63,10 +63,9 @@ STATIC_ROUTES: Mapping[str, tuple[str, str]] = {
 MODES = ("pairs", "ratings")
 LABELLER_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,39}")
 LABELLER_RULE = "1-40 characters: letters, digits, '.', '_' or '-', starting with a letter or digit"
-VIDEO_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\.mp4")
+VIDEO_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,127}\.mp4")
 MAX_BODY_BYTES = 16 * 1024
 STREAM_CHUNK = 64 * 1024
-CLOCK_SLACK = _dt.timedelta(seconds=5)
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; media-src 'self'; "
        "img-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'")
 
@@ -312,23 +311,39 @@ def _check_fields(body: Mapping[str, Any], required: Sequence[str],
                              f"{', '.join([*required, *optional])})")
 
 
+def _check_text(value: Any, depth: int = 0) -> None:
+    """Every string in a body must be valid Unicode text: a lone surrogate (``"\\ud800"``
+    is valid JSON) cannot be written to a UTF-8 label file."""
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            raise HTTPError(400, "body holds a string that is not valid Unicode text "
+                                 "(a lone surrogate)") from None
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_text(k, depth + 1)
+            _check_text(v, depth + 1)
+    elif isinstance(value, list):
+        for v in value:
+            _check_text(v, depth + 1)
+
+
 def _labeller_id(value: Any) -> str:
     if not isinstance(value, str) or not LABELLER_RE.fullmatch(value):
         raise HTTPError(400, f"labeller id must be {LABELLER_RULE}; got {value!r}")
     return value
 
 
-def _shown_at(value: Any, answered: _dt.datetime) -> str | None:
-    """Validate the ``shown_at`` the page echoes back (it got it from this server)."""
+def _check_shown_at(value: Any) -> None:
+    """The page echoes back the ``shown_at`` it was given; it must still be a timestamp
+    (it is not stored: the record's ``shown_at`` is the server's own, `LabelApp.shown`)."""
     if value is None:
-        return None
+        return
     try:
-        shown = io.parse_time(value)
+        io.parse_time(value)
     except ValueError as e:
         raise HTTPError(400, f"shown_at: {e}") from None
-    if shown > answered + CLOCK_SLACK:
-        raise HTTPError(400, f"shown_at {value} is in the future")
-    return value if shown <= answered else io.iso_ms(answered)
 
 
 class LabelApp:
@@ -342,6 +357,8 @@ class LabelApp:
         self.store = store
         self.mode = mode
         self.verbose = verbose
+        self._shown: dict[tuple[str, str], _dt.datetime] = {}
+        self._shown_lock = threading.Lock()
 
     def log(self, message: str) -> None:
         print(f"label_server: {message}", file=sys.stderr, flush=True)
@@ -353,9 +370,13 @@ class LabelApp:
                 "rating_scale": [L.RATING_MIN, L.RATING_MAX], "labels": list(L.LABEL_CHOICES)}
 
     def _mode(self, value: str | None) -> str:
+        """The server collects what it was started for (``--mode``), nothing else."""
         mode = value or self.mode
         if mode not in MODES:
             raise HTTPError(400, f"mode must be one of {MODES}, got {mode!r}")
+        if mode != self.mode:
+            raise HTTPError(409, f"this server collects {self.mode}, not {mode}; start "
+                                 f"another with --mode={mode}")
         return mode
 
     def next_item(self, labeller: Any, mode: str | None = None, after: str | None = None,
@@ -406,13 +427,26 @@ class LabelApp:
             out["answer"] = (None if prev is None else prev.label
                              if isinstance(prev, L.PreferenceLabel) else prev.rating)
         done = sum(1 for i in order if i in done_ids)
+        shown = io.utc_now()
+        if out is not None:
+            with self._shown_lock:
+                self._shown[(lid, out.get("pair_id") or out["traj_id"])] = shown
         return {"mode": mode, "labeller": lid, "done": done, "total": len(order),
-                "item": out, "shown_at": io.iso_ms()}
+                "item": out, "shown_at": io.iso_ms(shown)}
+
+    def shown(self, lid: str, item_id: str, answered: _dt.datetime) -> str | None:
+        """When this server last handed ``item_id`` to ``lid`` (None if it did not, e.g.
+        before a restart): every timestamp of a record is the server's clock."""
+        with self._shown_lock:
+            t = self._shown.get((lid, item_id))
+        return None if t is None or t > answered else io.iso_ms(t)
 
     def answer_pair(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one preference; 409 if already answered."""
         _check_fields(body, ("labeller", "pair_id", "left", "right", "label", "shown_at"),
                       ("revise",))
+        self._mode("pairs")
+        _check_shown_at(body["shown_at"])
         lid = _labeller_id(body["labeller"])
         labeller = f"human:{lid}"
         pair_id = body["pair_id"]
@@ -437,7 +471,7 @@ class LabelApp:
         rec = L.PreferenceLabel(
             pair_id=pair_id, left=expected[0], right=expected[1], label=label,
             labeller=labeller, source="human", answered_at=io.iso_ms(now),
-            shown_at=_shown_at(body["shown_at"], now))
+            shown_at=self.shown(lid, pair_id, now))
         path = self.store.pref_path(lid)
         with self.store.lock(lid):
             answered = self.store.answered_pairs(lid)
@@ -457,6 +491,8 @@ class LabelApp:
     def answer_rating(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one 1-5 humanness rating; 409 if already rated."""
         _check_fields(body, ("labeller", "traj_id", "rating", "shown_at"), ("revise",))
+        self._mode("ratings")
+        _check_shown_at(body["shown_at"])
         lid = _labeller_id(body["labeller"])
         labeller = f"human:{lid}"
         traj_id = body["traj_id"]
@@ -474,7 +510,7 @@ class LabelApp:
             raise HTTPError(400, f"revise must be true or false, got {revise!r}")
         now = io.utc_now()
         rec = L.Rating(traj_id=traj_id, rating=rating, labeller=labeller, source="human",
-                       answered_at=io.iso_ms(now), shown_at=_shown_at(body["shown_at"], now))
+                       answered_at=io.iso_ms(now), shown_at=self.shown(lid, traj_id, now))
         path = self.store.rating_path(lid)
         total = len(self.dataset.traj_ids)
         with self.store.lock(lid):
@@ -511,7 +547,7 @@ class RangeNotSatisfiable(Exception):
     """A byte range that starts beyond the end of the file (HTTP 416)."""
 
 
-_DIGITS = re.compile(r"[0-9]*")
+_DIGITS = re.compile(r"[0-9]{0,18}")  # up to an exabyte: int() stays cheap
 
 
 def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
@@ -555,10 +591,15 @@ class LabelHTTPServer(ThreadingHTTPServer):
 
     daemon_threads = True
     allow_reuse_address = True  # a restart right after a kill must get its port back
+    request_queue_size = 1024  # a crowd's burst of answers queues instead of being reset
 
     def __init__(self, address: tuple[str, int], app: LabelApp) -> None:
         self.app = app
         self.loopback_only = net.is_loopback(address[0])
+        # The Host names a loopback-bound page may be opened under: the usual local
+        # names and the address it was bound to (127.0.0.2 is loopback too).
+        bound = address[0].lower()
+        self.local_names = _LOCAL_NAMES | {bound, f"[{bound}]"}
         self.address_family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
         super().__init__(address, LabelRequestHandler)
 
@@ -574,6 +615,7 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
 
     server: LabelHTTPServer
     protocol_version = "HTTP/1.1"  # keep-alive: <video> makes many range requests
+    timeout = 30  # s a client may take to send a request or body before it is dropped
     server_version = "stretch-label-server/1"
 
     # ------------------------------------------------------------------ plumbing
@@ -607,6 +649,24 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             self.close_connection = True  # a body may be left unread: do not reuse the socket
         self._json(err.status, obj, head, err.headers)
 
+    def send_error(self, code: int, message: str | None = None,
+                   explain: str | None = None) -> None:
+        """The standard library's own errors (a malformed request line, an unknown
+        method, an oversized header) answered in JSON like every other error; an
+        unknown method is 405 with the methods there are, not 501."""
+        headers = {}
+        if code == 501:
+            code, message = 405, f"method {self.command} not allowed (GET, HEAD, POST only)"
+            headers = {"Allow": "GET, HEAD, POST"}
+        self.close_connection = True
+        if self.request_version == "HTTP/0.9":  # an unparsable request line: still HTTP/1.1
+            self.request_version = "HTTP/1.1"
+        try:
+            self._json(code, {"error": message or explain or "bad request", "status": code},
+                       head=getattr(self, "command", None) == "HEAD", headers=headers)
+        except OSError:
+            pass
+
     def _handle(self, fn: Callable[[], None], head: bool = False) -> None:
         try:
             self._check_host()
@@ -615,6 +675,8 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             self._error(e, head)
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True  # the browser gave up on a video range: normal
+        except TimeoutError:  # a body that never came: drop the connection, nothing stored
+            self.close_connection = True
         except Exception as e:  # a bug must answer 500, not leave the page hanging
             traceback.print_exc()
             self._error(HTTPError(500, f"internal error: {type(e).__name__}: {e}"), head)
@@ -632,7 +694,7 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             raise HTTPError(400, f"expected one Host header, got {len(hosts)}")
         host = hosts[0].strip().lower()
         name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
-        if name not in _LOCAL_NAMES:
+        if name not in self.server.local_names:
             raise HTTPError(403, f"unexpected Host header {host!r}; open the page as "
                                  f"{self.server.url}")
 
@@ -715,6 +777,9 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             body = json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise HTTPError(400, f"body is not valid JSON: {e}") from None
+        except RecursionError:
+            raise HTTPError(400, "body is nested too deeply") from None
+        _check_text(body)
         if not isinstance(body, dict):
             raise HTTPError(400, f"body must be a JSON object, got {type(body).__name__}")
         return body
@@ -747,7 +812,7 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             raise HTTPError(403, f"refused: videos/{name} resolves outside the dataset")
         try:
             f = open(path, "rb")
-        except (FileNotFoundError, IsADirectoryError):
+        except OSError:  # missing, a directory, a name the filesystem refuses
             raise HTTPError(404, f"no video videos/{name} in this dataset") from None
         with f:
             st = os.fstat(f.fileno())
