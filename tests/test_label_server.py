@@ -9,6 +9,7 @@ real ``python -m train.labelling`` process. The browser test reuses
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import http.client
 import json
 import os
@@ -174,7 +175,8 @@ def answer(base: str, labeller: str, label: str = "left", **override: Any) -> tu
     nxt = next_item(base, labeller)
     it = nxt["item"]
     body = {"labeller": labeller, "pair_id": it["pair_id"], "left": it["left"],
-            "right": it["right"], "label": label, "shown_at": nxt["shown_at"], **override}
+            "right": it["right"], "label": label, "shown_at": nxt["shown_at"],
+            "shown_sig": nxt["shown_sig"], **override}
     status, data, _ = call(f"{base}/api/answer", "POST", body)
     return status, data
 
@@ -247,7 +249,8 @@ def test_bad_requests_are_refused_and_write_nothing(dataset: Path, store: Path) 
         nxt = next_item(base, "carol")
         it = nxt["item"]
         good = {"labeller": "carol", "pair_id": it["pair_id"], "left": it["left"],
-                "right": it["right"], "label": "right", "shown_at": nxt["shown_at"]}
+                "right": it["right"], "label": "right", "shown_at": nxt["shown_at"],
+                "shown_sig": nxt["shown_sig"]}
         url = f"{base}/api/answer"
         cases: list[tuple[int, str, dict[str, Any]]] = [
             (404, "unknown pair id", {**good, "pair_id": "p99999"}),
@@ -339,18 +342,22 @@ def test_malformed_input_is_a_4xx_in_json(dataset: Path, store: Path,
             assert sock.recv(65536) == b""  # closed, not answered
             assert time.monotonic() - t0 < 8
         assert call(f"{base}/api/info")[0] == 200  # and the server goes on
-        # the record's shown_at is the server's clock, whatever the page sends back
+        # the record's shown_at is the server's clock: one the page altered is not kept
         nxt = next_item(base, "erin")
         it = nxt["item"]
         body = {"labeller": "erin", "pair_id": it["pair_id"], "left": it["left"],
-                "right": it["right"], "label": "left", "shown_at": "2001-01-01T00:00:00.000Z"}
+                "right": it["right"], "label": "left", "shown_at": "2001-01-01T00:00:00.000Z",
+                "shown_sig": nxt["shown_sig"]}
+        status, data, _ = call(url, "POST", body)
+        assert status == 200 and data["record"]["shown_at"] is None
+        body = {**body, "shown_at": nxt["shown_at"], "label": "tie", "revise": True}
         status, data, _ = call(url, "POST", body)
         assert status == 200 and data["record"]["shown_at"] == nxt["shown_at"]
         # a pairs server takes no ratings
         status, data, _ = call(f"{base}/api/rating", "POST", {
             "labeller": "erin", "traj_id": "t00000", "rating": 3, "shown_at": None})
         assert status == 409 and "--mode=ratings" in data["error"]
-    assert [r.labeller for r in L.read_records(store / "labels")] == ["human:erin"]
+    assert [r.labeller for r in L.read_records(store / "labels")] == ["human:erin"] * 2
     assert not (store / "ratings").exists()
 
 
@@ -470,7 +477,8 @@ def test_two_labellers_at_once(dataset: Path, store: Path) -> None:
         nxt = next_item(base, "carol")
         it = nxt["item"]
         body = {"labeller": "carol", "pair_id": it["pair_id"], "left": it["left"],
-                "right": it["right"], "label": "tie", "shown_at": nxt["shown_at"]}
+                "right": it["right"], "label": "tie", "shown_at": nxt["shown_at"],
+                "shown_sig": nxt["shown_sig"]}
         results: list[int] = []
         racers = [threading.Thread(target=lambda: results.append(
             call(f"{base}/api/answer", "POST", body)[0])) for _ in range(2)]
@@ -495,7 +503,8 @@ def test_ratings_mode(dataset: Path, store: Path) -> None:
         nxt = next_item(base, "dave")
         assert nxt["mode"] == "ratings" and nxt["total"] == 6 and nxt["item"]["traj_id"] == "t00000"
         url = f"{base}/api/rating"
-        body = {"labeller": "dave", "traj_id": "t00000", "rating": 4, "shown_at": nxt["shown_at"]}
+        body = {"labeller": "dave", "traj_id": "t00000", "rating": 4, "shown_at": nxt["shown_at"],
+                "shown_sig": nxt["shown_sig"]}
         for bad, needle in ((0, "rating must be"), (6, "rating must be"), ("3", "rating must be"),
                             (True, "rating must be"), (2.0, "rating must be")):
             status, data, _ = call(url, "POST", {**body, "rating": bad})
@@ -653,3 +662,100 @@ def test_command_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "--mode" in capsys.readouterr().err
     assert S.main(["--dataset=x", "--colour=red"]) == 2
     assert "unknown option --colour" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- a crowd
+
+
+def test_invites_let_each_labeller_see_only_their_own(dataset: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    from train.labelling.invites import COOKIE, InviteBook
+
+    store = tmp_path / "store"
+    assert S.main(["invite", f"--store={store}", "--labeller=ann",
+                   "--url=https://labels.example.org/"]) == 0
+    link = re.search(r"https://labels\.example\.org/\?invite=(\S+)", capsys.readouterr().out)
+    assert link, "the invite command prints the link"
+    t_ann = link.group(1)
+    assert t_ann not in (store / "invites.json").read_text()  # only its hash is kept
+    book = InviteBook(store)
+    t_bob, t_boss = book.create("bob"), book.create("boss", admin=True)
+    as_ = lambda t: {"Cookie": f"{COOKIE}={t}"}  # noqa: E731
+    with running(dataset, store) as base:
+        assert call(f"{base}/api/info")[0] == 401
+        assert call(f"{base}/videos/t00000.mp4")[0] == 401
+        assert raw_get(base, "/")[0] == 200  # the page itself holds no data
+        assert raw_get(base, "/?invite=not-a-token")[0] == 401
+        status, _, resp = raw_get(base, f"/?invite={t_ann}")
+        cookie = resp.getheader("Set-Cookie") or ""
+        assert status == 303 and resp.getheader("Location") == "/"
+        assert f"{COOKIE}={t_ann}" in cookie and "HttpOnly" in cookie and "SameSite=Strict" \
+            in cookie
+        status, info, _ = call(f"{base}/api/info", headers=as_(t_ann))
+        assert status == 200 and info["labeller"] == "ann"
+        assert call(f"{base}/api/next?labeller=bob", headers=as_(t_ann))[0] == 403
+        nxt = call(f"{base}/api/next?labeller=ann", headers=as_(t_ann))[1]
+        it = nxt["item"]
+        body = {"labeller": "ann", "pair_id": it["pair_id"], "left": it["left"],
+                "right": it["right"], "label": "left", "shown_at": nxt["shown_at"],
+                "shown_sig": nxt["shown_sig"]}
+        assert call(f"{base}/api/answer", "POST", body, headers=as_(t_bob))[0] == 403
+        assert call(f"{base}/api/answer", "POST", body)[0] == 401
+        assert call(f"{base}/api/answer", "POST", body, headers=as_(t_ann))[0] == 200
+        assert call(f"{base}/api/answer", "POST", {**body, "revise": True, "label": "tie"},
+                    headers={**as_(t_ann), "Origin": "https://evil.example"})[0] == 403
+        bob = call(f"{base}/api/next?labeller=bob", headers=as_(t_bob))[1]
+        assert bob["done"] == 0 and bob["item"]["answer"] is None  # ann's answer is hers
+        assert call(f"{base}/videos/t00000.mp4", headers=as_(t_bob))[0] == 200
+        assert call(f"{base}/api/admin", headers=as_(t_ann))[0] == 403
+        status, prog, _ = call(f"{base}/api/admin", headers=as_(t_boss))
+        assert status == 200
+        assert {r["labeller"]: r["done"] for r in prog["labellers"]} == {"ann": 1, "bob": 0}
+        assert "answer" not in json.dumps(prog)  # counts, never answers
+        assert S.main(["revoke", f"--store={store}", "--labeller=ann"]) == 0
+        assert call(f"{base}/api/info", headers=as_(t_ann))[0] == 401  # at once, no restart
+    assert S.main(["revoke", f"--store={store}", "--labeller=nobody"]) == 2
+
+
+def test_a_network_address_needs_invites_and_a_public_url(dataset: Path, tmp_path: Path
+                                                           ) -> None:
+    from train.labelling.invites import InviteBook
+
+    store = tmp_path / "store"
+    cfg = S.ServerConfig(dataset=str(dataset), store=str(store), host="0.0.0.0", port=0)
+    with pytest.raises(S.ConfigError, match="without invites"):
+        S.make_server(cfg)
+    InviteBook(store).create("ann")
+    with pytest.raises(S.ConfigError, match="--public_url"):
+        S.make_server(cfg)
+    server = S.make_server(dataclasses.replace(cfg, public_url="https://labels.example.org/"))
+    try:
+        assert server.url == "https://labels.example.org/"
+        assert server.local_names == {"0.0.0.0", "[0.0.0.0]", "labels.example.org"}
+    finally:
+        server.server_close()
+
+
+def test_tls_from_a_certificate_file(dataset: Path, tmp_path: Path) -> None:
+    import ssl
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl not installed")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-subj", "/CN=localhost", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    server = S.make_server(S.ServerConfig(dataset=str(dataset), store=str(tmp_path / "s"),
+                                          port=0, tls_cert=str(cert), tls_key=str(key)))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        assert server.url.startswith("https://")
+        ctx = ssl.create_default_context(cafile=str(cert))
+        ctx.check_hostname = False
+        with urllib.request.urlopen(f"{server.url}api/info", context=ctx, timeout=10) as r:
+            assert r.status == 200 and json.loads(r.read())["mode"] == "pairs"
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -34,9 +34,12 @@ import datetime as _dt
 import email.utils
 import fcntl
 import hashlib
+import hmac
+import http.cookies
 import json
 import os
 import re
+import secrets
 import socket
 import sys
 import threading
@@ -51,6 +54,7 @@ from common import io, net
 from common.cli import ConfigError, parse_config
 from train import labels as L
 from train.dataset import DatasetError, Pair, load_pairs, read_manifest
+from train.labelling.invites import COOKIE, InviteBook, InviteConfig, Invitee, invite_link
 
 PAGE_DIR = Path(__file__).with_name("page")
 # URL -> (file in PAGE_DIR, content type). A fixed table, so no URL ever becomes a path.
@@ -83,6 +87,11 @@ class ServerConfig:
     mode: str = "pairs"
     store: str = ""  # where labels/ and ratings/ are written; empty: the dataset itself
     verbose: bool = False
+    # Remote labellers (docs/LABELLING.md, "A remote crowd"): the address people open,
+    # whose host name the Host and Origin checks accept; a certificate to serve HTTPS.
+    public_url: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,6 +289,15 @@ class LabelStore:
         return {r.traj_id: r for r in self._records(self.rating_path(labeller_id))
                 if isinstance(r, L.Rating)}
 
+    def secret(self) -> bytes:
+        """The key that signs the ``shown_at`` times this server hands out (kept in the
+        store, so signatures outlive a restart)."""
+        path = self.root / ".shown_secret"
+        if not path.is_file():
+            io.write_bytes(path, secrets.token_bytes(32))
+            path.chmod(0o600)
+        return path.read_bytes()
+
     def append(self, path: Path, record: L.Record) -> None:
         """Durably append one record (returns only after fsync)."""
         L.append_records(path, [record])
@@ -329,6 +347,11 @@ def _check_text(value: Any, depth: int = 0) -> None:
             _check_text(v, depth + 1)
 
 
+def _labeller_id_or_config_error(value: str) -> None:
+    if not LABELLER_RE.fullmatch(value):
+        raise ConfigError(f"--labeller must be {LABELLER_RULE}; got {value!r}")
+
+
 def _labeller_id(value: Any) -> str:
     if not isinstance(value, str) or not LABELLER_RE.fullmatch(value):
         raise HTTPError(400, f"labeller id must be {LABELLER_RULE}; got {value!r}")
@@ -337,7 +360,7 @@ def _labeller_id(value: Any) -> str:
 
 def _check_shown_at(value: Any) -> None:
     """The page echoes back the ``shown_at`` it was given; it must still be a timestamp
-    (it is not stored: the record's ``shown_at`` is the server's own, `LabelApp.shown`)."""
+    (stored only with the server's signature: `LabelApp.shown`)."""
     if value is None:
         return
     try:
@@ -357,11 +380,23 @@ class LabelApp:
         self.store = store
         self.mode = mode
         self.verbose = verbose
-        self._shown: dict[tuple[str, str], _dt.datetime] = {}
-        self._shown_lock = threading.Lock()
+        self.invites = InviteBook(store.root)
+        self._secret = store.secret()
 
     def log(self, message: str) -> None:
         print(f"label_server: {message}", file=sys.stderr, flush=True)
+
+    def progress(self) -> dict[str, Any]:
+        """Everyone's progress (counts, never answers): the admin view."""
+        total = len(self.dataset.pairs) if self.mode == "pairs" else len(self.dataset.traj_ids)
+        people = sorted({p.stem.removeprefix("human_") for kind in ("preference", "rating")
+                         for p in self.store.human_files(kind)} | set(self.invites.labellers()))
+        rows = []
+        for lid in people:
+            done = self._done(self.store.answered_pairs(lid) if self.mode == "pairs"
+                              else self.store.rated(lid), self.mode)
+            rows.append({"labeller": lid, "done": done, "total": total})
+        return {"dataset": self.dataset.name, "mode": self.mode, "labellers": rows}
 
     def info(self) -> dict[str, Any]:
         return {"dataset": self.dataset.name, "mode": self.mode,
@@ -427,24 +462,31 @@ class LabelApp:
             out["answer"] = (None if prev is None else prev.label
                              if isinstance(prev, L.PreferenceLabel) else prev.rating)
         done = sum(1 for i in order if i in done_ids)
-        shown = io.utc_now()
-        if out is not None:
-            with self._shown_lock:
-                self._shown[(lid, out.get("pair_id") or out["traj_id"])] = shown
+        shown = io.iso_ms()
+        sig = self._sign(lid, out.get("pair_id") or out["traj_id"], shown) if out else None
         return {"mode": mode, "labeller": lid, "done": done, "total": len(order),
-                "item": out, "shown_at": io.iso_ms(shown)}
+                "item": out, "shown_at": shown, "shown_sig": sig}
 
-    def shown(self, lid: str, item_id: str, answered: _dt.datetime) -> str | None:
-        """When this server last handed ``item_id`` to ``lid`` (None if it did not, e.g.
-        before a restart): every timestamp of a record is the server's clock."""
-        with self._shown_lock:
-            t = self._shown.get((lid, item_id))
-        return None if t is None or t > answered else io.iso_ms(t)
+    def _sign(self, lid: str, item_id: str, shown: str) -> str:
+        msg = f"{lid}\n{item_id}\n{shown}".encode()
+        return hmac.new(self._secret, msg, hashlib.sha256).hexdigest()[:32]
+
+    def shown(self, lid: str, item_id: str, body: Mapping[str, Any],
+              answered: _dt.datetime) -> str | None:
+        """The record's ``shown_at``: the time this server handed ``item_id`` to ``lid``,
+        as the page echoes it back with the server's signature (a page cannot forge or
+        alter it, and it survives a restart); None without a valid signature."""
+        shown, sig = body.get("shown_at"), body.get("shown_sig")
+        if not isinstance(shown, str) or not isinstance(sig, str):
+            return None
+        if not hmac.compare_digest(self._sign(lid, item_id, shown), sig):
+            return None
+        return shown if io.parse_time(shown) <= answered else None
 
     def answer_pair(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one preference; 409 if already answered."""
         _check_fields(body, ("labeller", "pair_id", "left", "right", "label", "shown_at"),
-                      ("revise",))
+                      ("revise", "shown_sig"))
         self._mode("pairs")
         _check_shown_at(body["shown_at"])
         lid = _labeller_id(body["labeller"])
@@ -471,7 +513,7 @@ class LabelApp:
         rec = L.PreferenceLabel(
             pair_id=pair_id, left=expected[0], right=expected[1], label=label,
             labeller=labeller, source="human", answered_at=io.iso_ms(now),
-            shown_at=self.shown(lid, pair_id, now))
+            shown_at=self.shown(lid, pair_id, body, now))
         path = self.store.pref_path(lid)
         with self.store.lock(lid):
             answered = self.store.answered_pairs(lid)
@@ -490,7 +532,8 @@ class LabelApp:
 
     def answer_rating(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one 1-5 humanness rating; 409 if already rated."""
-        _check_fields(body, ("labeller", "traj_id", "rating", "shown_at"), ("revise",))
+        _check_fields(body, ("labeller", "traj_id", "rating", "shown_at"),
+                      ("revise", "shown_sig"))
         self._mode("ratings")
         _check_shown_at(body["shown_at"])
         lid = _labeller_id(body["labeller"])
@@ -510,7 +553,7 @@ class LabelApp:
             raise HTTPError(400, f"revise must be true or false, got {revise!r}")
         now = io.utc_now()
         rec = L.Rating(traj_id=traj_id, rating=rating, labeller=labeller, source="human",
-                       answered_at=io.iso_ms(now), shown_at=self.shown(lid, traj_id, now))
+                       answered_at=io.iso_ms(now), shown_at=self.shown(lid, traj_id, body, now))
         path = self.store.rating_path(lid)
         total = len(self.dataset.traj_ids)
         with self.store.lock(lid):
@@ -593,21 +636,29 @@ class LabelHTTPServer(ThreadingHTTPServer):
     allow_reuse_address = True  # a restart right after a kill must get its port back
     request_queue_size = 1024  # a crowd's burst of answers queues instead of being reset
 
-    def __init__(self, address: tuple[str, int], app: LabelApp) -> None:
+    def __init__(self, address: tuple[str, int], app: LabelApp,
+                 app_public_url: str = "") -> None:
         self.app = app
+        self.public_url = app_public_url
         self.loopback_only = net.is_loopback(address[0])
         # The Host names a loopback-bound page may be opened under: the usual local
         # names and the address it was bound to (127.0.0.2 is loopback too).
         bound = address[0].lower()
-        self.local_names = _LOCAL_NAMES | {bound, f"[{bound}]"}
+        public = urlsplit(app_public_url).hostname if app_public_url else None
+        own = {bound, f"[{bound}]"} | ({public} if public else set())  # behind a proxy too
+        # On a network address only the names labellers are given, and the address.
+        self.local_names = frozenset(own | (_LOCAL_NAMES if self.loopback_only else set()))
+        self.tls = False
         self.address_family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
         super().__init__(address, LabelRequestHandler)
 
     @property
     def url(self) -> str:
+        if self.public_url:
+            return self.public_url.rstrip("/") + "/"
         host, port = self.server_address[:2]
         host = f"[{host}]" if ":" in str(host) else str(host)
-        return f"http://{host}:{port}/"
+        return f"{'https' if self.tls else 'http'}://{host}:{port}/"
 
 
 class LabelRequestHandler(BaseHTTPRequestHandler):
@@ -682,13 +733,13 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             self._error(HTTPError(500, f"internal error: {type(e).__name__}: {e}"), head)
 
     def _check_host(self) -> None:
-        """Refuse foreign Host names when bound to loopback (DNS-rebinding guard).
+        """Refuse Host names other than the server's own (a DNS-rebinding guard).
 
-        Without it a web page on another site could resolve its own name to 127.0.0.1
-        and post answers in a labeller's name.
+        Without it a web page on another site could resolve its own name to the server's
+        address and post answers in a labeller's name.  Bound to loopback the own names
+        are localhost and the loopback addresses; bound to a network address, that
+        address and ``--public_url``'s host.  A POST's Origin must be one of them too.
         """
-        if not self.server.loopback_only:
-            return
         hosts = self.headers.get_all("Host") or []
         if len(hosts) != 1:
             raise HTTPError(400, f"expected one Host header, got {len(hosts)}")
@@ -697,6 +748,50 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
         if name not in self.server.local_names:
             raise HTTPError(403, f"unexpected Host header {host!r}; open the page as "
                                  f"{self.server.url}")
+        origin = self.headers.get("Origin")
+        if self.command == "POST" and origin and origin != "null":
+            o = urlsplit(origin).hostname or ""
+            if o.lower() not in self.server.local_names and f"[{o}]" not in \
+                    self.server.local_names:
+                raise HTTPError(403, f"cross-site request from {origin!r} refused")
+
+    # ------------------------------------------------------------------ invites
+
+    def _invitee(self) -> Invitee | None:
+        """Who this request is, by its invite cookie (None: no valid invite)."""
+        cookies = http.cookies.SimpleCookie()
+        try:
+            cookies.load(self.headers.get("Cookie") or "")
+        except http.cookies.CookieError:
+            return None
+        morsel = cookies.get(COOKIE)
+        return self.server.app.invites.lookup(morsel.value if morsel else None)
+
+    def _require_invitee(self) -> Invitee | None:
+        """With invites in the store, every API call and video needs a valid one."""
+        if not self.server.app.invites.exists():
+            return None
+        who = self._invitee()
+        if who is None:
+            raise HTTPError(401, "this labelling page needs your invite link (ask the "
+                                 "study's organiser for one, or for a new one if yours "
+                                 "was revoked)")
+        return who
+
+    def _same_labeller(self, who: Invitee | None, labeller: Any) -> None:
+        if who is not None and labeller != who.labeller:
+            raise HTTPError(403, f"this invite is for labeller {who.labeller!r}, not "
+                                 f"{labeller!r}")
+
+    def _accept_invite(self, token: str) -> None:
+        """``/?invite=TOKEN``: keep the token in a cookie and drop it from the address."""
+        who = self.server.app.invites.lookup(token)
+        if who is None:
+            raise HTTPError(401, "this invite link is not valid (revoked, or mistyped)")
+        cookie = (f"{COOKIE}={token}; Path=/; HttpOnly; SameSite=Strict; Max-Age=31536000"
+                  + ("; Secure" if self.server.tls or self.server.public_url.startswith(
+                      "https") else ""))
+        self._send(303, b"", "text/plain", {"Location": "/", "Set-Cookie": cookie})
 
     # ------------------------------------------------------------------ methods
 
@@ -721,12 +816,26 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
         parts = urlsplit(self.path)
         path = parts.path
         app = self.server.app
+        invite = parse_qs(parts.query).get("invite")
+        if path == "/" and invite:
+            self._accept_invite(invite[-1])
+            return
         if path in STATIC_ROUTES:
             self._static(*STATIC_ROUTES[path], head=head)
-        elif path == "/favicon.ico":
+            return
+        if path == "/favicon.ico":
             self._send(204, b"", "image/x-icon", head=head)
-        elif path == "/api/info":
-            self._json(200, app.info(), head)
+            return
+        who = self._require_invitee()
+        if path == "/api/info":
+            info = app.info()
+            if who is not None:
+                info["labeller"] = who.labeller
+            self._json(200, info, head)
+        elif path == "/api/admin":
+            if who is None or not who.admin:
+                raise HTTPError(403, "the progress view needs an admin invite")
+            self._json(200, app.progress(), head)
         elif path == "/api/next":
             q = parse_qs(parts.query, keep_blank_values=True)
             one = {k: v[-1] for k, v in q.items()}
@@ -735,6 +844,7 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
                 raise HTTPError(400, f"unknown query parameter(s): {', '.join(unknown)}")
             if "labeller" not in one:
                 raise HTTPError(400, "missing query parameter: labeller")
+            self._same_labeller(who, one["labeller"])
             self._json(200, app.next_item(one["labeller"], one.get("mode"), one.get("after"),
                                           one.get("item")), head)
         elif path.startswith("/videos/"):
@@ -753,7 +863,9 @@ class LabelRequestHandler(BaseHTTPRequestHandler):
             if path in ("/api/next", "/api/info") or path in STATIC_ROUTES:
                 raise HTTPError(405, f"{path} takes GET", headers={"Allow": "GET, HEAD"})
             raise HTTPError(404, f"no such route: POST {path}")
+        who = self._require_invitee()
         body = self._read_json_body()
+        self._same_labeller(who, body.get("labeller"))
         self._json(200, routes[path](body))
 
     def _read_json_body(self) -> dict[str, Any]:
@@ -872,12 +984,42 @@ def make_server(config: ServerConfig) -> LabelHTTPServer:
     ds = load_label_dataset(config.dataset, config.mode)
     store = LabelStore(config.store or ds.root)
     app = LabelApp(ds, store, config.mode, config.verbose)
+    if not net.is_loopback(config.host):
+        # Reachable by others: only invited people, under the name they were given.
+        if not app.invites.labellers():
+            raise ConfigError(
+                f"refusing to listen on {config.host} without invites: anyone who reaches "
+                "it could read and overwrite answers. Create them with `python -m "
+                f"train.labelling invite --store={store.root} --labeller=ID`, or bind "
+                "--host=127.0.0.1")
+        if not config.public_url:
+            raise ConfigError("--public_url=https://NAME/ is needed with a network --host: "
+                              "the address labellers open (its host is the only Host "
+                              "name the server accepts)")
+        if not (config.tls_cert or config.public_url.startswith("https://")):
+            app.log("warning: plain HTTP on a network address: invite cookies and answers "
+                    "cross the network unencrypted; give --tls_cert/--tls_key or serve "
+                    "behind an HTTPS reverse proxy (docs/LABELLING.md)")
+    if bool(config.tls_cert) != bool(config.tls_key):
+        raise ConfigError("--tls_cert and --tls_key go together")
     store.prepare(app.log)
     try:
-        return LabelHTTPServer((config.host, config.port), app)
+        server = LabelHTTPServer((config.host, config.port), app, config.public_url)
     except OSError as e:
         raise ConfigError(f"cannot listen on {config.host}:{config.port}: {e.strerror}; "
                           f"pick another --port") from None
+    if config.tls_cert:
+        import ssl
+
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        try:
+            ctx.load_cert_chain(config.tls_cert, config.tls_key)
+        except (OSError, ssl.SSLError) as e:
+            server.server_close()
+            raise ConfigError(f"cannot load --tls_cert/--tls_key: {e}") from None
+        server.socket = ctx.wrap_socket(server.socket, server_side=True)
+        server.tls = True
+    return server
 
 
 def serve(config: ServerConfig) -> None:
@@ -985,6 +1127,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 parts.append(f"{counts['ratings']} ratings from {counts['rating_labellers']} "
                              f"labeller(s) -> {econf.ratings_out}")
             print("label_server export: " + "; ".join(parts))
+            return 0
+        if args and args[0] in ("invite", "revoke"):
+            iconf, _ = parse_config(args[1:], {"default": InviteConfig}, "default")
+            if not iconf.store or not iconf.labeller:
+                raise ConfigError(f"{args[0]} needs --store=DIR and --labeller=ID")
+            _labeller_id_or_config_error(iconf.labeller)
+            book = InviteBook(iconf.store)
+            if args[0] == "revoke":
+                book.revoke(iconf.labeller)
+                print(f"label_server: revoked {iconf.labeller}'s invite in {book.path}")
+                return 0
+            token = book.create(iconf.labeller, admin=iconf.admin)
+            print(f"label_server: invite for {iconf.labeller}"
+                  f"{' (admin)' if iconf.admin else ''}: {invite_link(iconf.url, token)}")
+            print(f"label_server: only its hash is kept, in {book.path}; send the link to "
+                  "that person alone")
             return 0
         if args and args[0] == "serve":
             args = args[1:]

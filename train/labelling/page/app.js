@@ -17,7 +17,7 @@
   const MAX_DRIFT_S = 0.08;   // more drift than this and the follower is re-seeked
 
   const state = {
-    info: null, mode: "pairs", labeller: null, item: null, shownAt: null,
+    info: null, mode: "pairs", labeller: null, item: null, shownAt: null, shownSig: null,
     busy: true, pending: null, timer: null,
     revising: false, // the shown item was answered before: the next answer replaces it
     last: null,      // id of the last item answered in this tab, for undo
@@ -201,6 +201,7 @@
     renderProgress(r.data.done, r.data.total);
     state.item = r.data.item;
     state.shownAt = r.data.shown_at;
+    state.shownSig = r.data.shown_sig;
     state.revising = Boolean(state.item && state.item.answer !== null);
     if (!state.item) {
       player.stop();
@@ -247,9 +248,11 @@
     const it = state.item;
     state.pending = state.mode === "pairs"
       ? { path: "/api/answer", body: { labeller: state.labeller, pair_id: it.pair_id,
-          left: it.left, right: it.right, label: value, shown_at: state.shownAt } }
+          left: it.left, right: it.right, label: value, shown_at: state.shownAt,
+          shown_sig: state.shownSig } }
       : { path: "/api/rating", body: { labeller: state.labeller, traj_id: it.traj_id,
-          rating: Number(value), shown_at: state.shownAt } };
+          rating: Number(value), shown_at: state.shownAt,
+          shown_sig: state.shownSig } };
     if (state.revising) state.pending.body.revise = true;
     state.pending.id = it.pair_id || it.traj_id;
     submit();
@@ -334,12 +337,22 @@
       retryLater(init);
       return;
     }
+    if (!r.ok) {  // e.g. 401: this server takes invited labellers only
+      setStatus(`Error: ${r.data.error}`, "error");
+      return;
+    }
     state.info = r.data;
     state.mode = r.data.mode;
     document.body.dataset.mode = state.mode;
     if (state.mode === "ratings") $("title").textContent = "How human-like is the robot?";
     document.title = `${$("title").textContent} (${r.data.dataset})`;
     showWhere("");
+    if (r.data.labeller) {  // an invite link: the server knows who this is
+      setLabeller(r.data.labeller);
+      $("change-labeller").hidden = true;
+      loadNext();
+      return;
+    }
     const saved = localStorage.getItem(STORAGE_KEY);
     if (saved && labellerOk(saved)) {
       setLabeller(saved);
