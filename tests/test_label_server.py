@@ -759,3 +759,47 @@ def test_tls_from_a_certificate_file(dataset: Path, tmp_path: Path) -> None:
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_gold_items_find_and_drop_a_careless_labeller(dataset: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    """An expert's answers become gold; a labeller who contradicts them is named in the
+    quality report and left out of the export, one who agrees is kept."""
+    from train.labelling import quality as Q
+
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    pairs = [S.Pair(p["pair_id"], p["a"], p["b"])
+             for p in json.loads((ds / "pairs.json").read_text())["pairs"]]
+    now = io.iso_ms()
+
+    def labels(who: str, pick_a: Sequence[bool]) -> list[L.PreferenceLabel]:
+        return [L.PreferenceLabel(pair_id=p.pair_id, left=p.a, right=p.b,
+                                  label="left" if a else "right", labeller=who,
+                                  source="human", answered_at=now)
+                for p, a in zip(pairs, pick_a, strict=False)]
+
+    expert = tmp_path / "expert.jsonl"
+    L.append_records(expert, labels("human:expert", [True] * 4))
+    assert S.main(["gold", f"--dataset={ds}", f"--from_labels={expert}"]) == 0
+    assert Q.load_gold(ds)["pairs"] == {p.pair_id: p.a for p in pairs[:4]}
+    L.append_records(ds / "labels" / "human_good.jsonl", labels("human:good", [True] * 6))
+    L.append_records(ds / "labels" / "human_bad.jsonl", labels("human:bad", [False] * 6))
+    (ds / "gold.json").write_text(json.dumps({**json.loads((ds / "gold.json").read_text()),
+                                              "ratings": {"t00000": [1, 2]}}))
+    out = tmp_path / "out" / "human.jsonl"
+    assert S.main(["export", f"--dataset={ds}", f"--out={out}"]) == 0
+    printed = capsys.readouterr().out
+    assert "left out human:bad: agreed with 0 of 4 gold pairs" in printed
+    assert {r.labeller for r in L.read_labels(out)} == {"human:good"}
+    report = json.loads(out.with_suffix(".quality.json").read_text())
+    good, bad = report["labellers"]["human:good"], report["labellers"]["human:bad"]
+    assert good["gold_pairs_agreement"] == 1.0 and bad["gold_pairs_agreement"] == 0.0
+    # on the two non-gold pairs each has one other labeller, who answered the other way
+    assert good["peer_pairs"] == 2 and good["peer_agreement"] == 0.0
+    assert list(report["dropped"]) == ["human:bad"]
+    # the rule is documented and can be switched off; people's own files are untouched
+    assert S.main(["export", f"--dataset={ds}", f"--out={out}", "--drop_careless=false"]) == 0
+    assert {r.labeller for r in L.read_labels(out)} == {"human:good", "human:bad"}
+    assert len(L.read_labels(ds / "labels" / "human_bad.jsonl")) == 6

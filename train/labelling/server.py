@@ -3,7 +3,9 @@
     python -m train.labelling --dataset=datasets/NAME [--host=127.0.0.1] [--port=8765]
         [--mode=pairs|ratings] [--store=DIR] [--verbose=true]
     python -m train.labelling export --dataset=datasets/NAME --out=FILE.jsonl
-        [--ratings_out=FILE.jsonl] [--store=DIR] [--all_answers=true]
+        [--ratings_out=FILE.jsonl] [--store=DIR] [--all_answers=true] [--drop_careless=..]
+    python -m train.labelling invite|revoke --store=DIR --labeller=ID   (invites.py)
+    python -m train.labelling gold --dataset=datasets/NAME --from_labels=FILE   (quality.py)
 
 docs/LABELLING.md is the user's side; this docstring is the why of the design.
 
@@ -54,6 +56,7 @@ from common import io, net
 from common.cli import ConfigError, parse_config
 from train import labels as L
 from train.dataset import DatasetError, Pair, load_pairs, read_manifest
+from train.labelling import quality as Q
 from train.labelling.invites import COOKIE, InviteBook, InviteConfig, Invitee, invite_link
 
 PAGE_DIR = Path(__file__).with_name("page")
@@ -95,6 +98,14 @@ class ServerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class GoldConfig:
+    """Command line of ``gold``: an expert's clear answers become the gold pairs."""
+
+    dataset: str = ""
+    from_labels: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
 class ExportConfig:
     """Command line of ``export``: merge every person's files into one label file."""
 
@@ -103,6 +114,11 @@ class ExportConfig:
     ratings_out: str = ""
     store: str = ""
     all_answers: bool = False  # keep superseded answers too (default: latest per item)
+    # Quality control (train/labelling/quality.py): labellers who fail the gold items are
+    # left out of the export; the per-labeller report goes beside the output.
+    drop_careless: bool = True
+    min_gold: int = 3  # gold items a labeller must have answered before the rule applies
+    min_agreement: float = 0.75  # ... and the share of them they must get right
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -1073,18 +1089,45 @@ def export_labels(config: ExportConfig) -> dict[str, int]:
         raise ConfigError("give --out=FILE.jsonl (preferences) and/or --ratings_out=FILE.jsonl")
     ds = load_label_dataset(config.dataset, mode=None)
     store = LabelStore(config.store or ds.root)
-    counts: dict[str, int] = {}
+    counts: dict[str, Any] = {}
+    for given in (config.out, config.ratings_out):
+        if given:
+            _refuse_inside(Path(given), store)
+    prefs: list[L.PreferenceLabel] = []
+    for f in store.human_files("preference"):
+        for lab in L.read_labels(f):
+            pair = ds.pair(lab.pair_id)
+            if pair is None or {lab.left, lab.right} != {pair.a, pair.b}:
+                raise ExportError(f"{f}: {lab.pair_id} ({lab.left}/{lab.right}) is not a "
+                                  f"pair of {ds.root}; wrong --dataset?")
+            prefs.append(lab)
+    ratings: list[L.Rating] = []
+    for f in store.human_files("rating"):
+        for r in L.read_ratings(f):
+            if not ds.has_traj(r.traj_id):
+                raise ExportError(f"{f}: {r.traj_id} is not a trajectory of {ds.root}; "
+                                  f"wrong --dataset?")
+            ratings.append(r)
+    try:
+        gold = Q.load_gold(ds.root)
+    except ValueError as e:
+        raise ExportError(str(e)) from None
+    report = Q.quality_report(prefs, ratings, gold)
+    dropped = (Q.careless(report, config.min_gold, config.min_agreement)
+               if config.drop_careless else {})
+    prefs = [p for p in prefs if p.labeller not in dropped]
+    ratings = [r for r in ratings if r.labeller not in dropped]
+    quality = Path(config.out or config.ratings_out).with_suffix(".quality.json")
+    io.write_json(quality, {"gold_pairs": len(gold["pairs"]),
+                            "gold_ratings": len(gold["ratings"]),
+                            "rule": {"min_gold": config.min_gold,
+                                     "min_agreement": config.min_agreement,
+                                     "applied": config.drop_careless},
+                            "dropped": dropped, "labellers": report})
+    counts["quality"] = str(quality)
+    counts["dropped"] = dropped
     if config.out:
         out = Path(config.out)
-        _refuse_inside(out, store)
-        prefs: list[L.PreferenceLabel] = []
-        for f in store.human_files("preference"):
-            for lab in L.read_labels(f):
-                pair = ds.pair(lab.pair_id)
-                if pair is None or {lab.left, lab.right} != {pair.a, pair.b}:
-                    raise ExportError(f"{f}: {lab.pair_id} ({lab.left}/{lab.right}) is not a "
-                                      f"pair of {ds.root}; wrong --dataset?")
-                prefs.append(lab)
         if not config.all_answers:
             prefs = L.latest_per_pair(prefs)
         io.write_jsonl(out, [r.to_json() for r in prefs], sort_keys=False)
@@ -1094,14 +1137,6 @@ def export_labels(config: ExportConfig) -> dict[str, int]:
         counts["preference_labellers"] = len({p.labeller for p in prefs})
     if config.ratings_out:
         rout = Path(config.ratings_out)
-        _refuse_inside(rout, store)
-        ratings: list[L.Rating] = []
-        for f in store.human_files("rating"):
-            for r in L.read_ratings(f):
-                if not ds.has_traj(r.traj_id):
-                    raise ExportError(f"{f}: {r.traj_id} is not a trajectory of {ds.root}; "
-                                      f"wrong --dataset?")
-                ratings.append(r)
         if not config.all_answers:
             ratings = _latest_ratings(ratings)
         io.write_jsonl(rout, [r.to_json() for r in ratings], sort_keys=False)
@@ -1127,6 +1162,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                 parts.append(f"{counts['ratings']} ratings from {counts['rating_labellers']} "
                              f"labeller(s) -> {econf.ratings_out}")
             print("label_server export: " + "; ".join(parts))
+            for who, why in counts["dropped"].items():
+                print(f"label_server export: left out {who}: {why}")
+            print(f"label_server export: per-labeller agreement -> {counts['quality']}")
+            return 0
+        if args and args[0] == "gold":
+            gconf, _ = parse_config(args[1:], {"default": GoldConfig}, "default")
+            if not gconf.dataset or not gconf.from_labels:
+                raise ConfigError("gold needs --dataset=DIR and --from_labels=FILE (an "
+                                  "expert's answers)")
+            ds = load_label_dataset(gconf.dataset, mode=None)
+            gold = Q.gold_from_labels(L.read_labels(gconf.from_labels))
+            unknown = sorted(p for p in gold if ds.pair(p) is None)
+            if unknown:
+                raise ConfigError(f"{gconf.from_labels}: pairs not in {ds.root}: "
+                                  f"{', '.join(unknown[:5])}")
+            path = Q.write_gold(ds.root, gold, Q.load_gold(ds.root)["ratings"])
+            print(f"label_server: {len(gold)} gold pairs -> {path}")
             return 0
         if args and args[0] in ("invite", "revoke"):
             iconf, _ = parse_config(args[1:], {"default": InviteConfig}, "default")
