@@ -250,3 +250,61 @@ def test_ratings_page(browser: Any, tmp_path: Path) -> None:
         p.close()
     finally:
         _stop(proc)
+
+
+def test_later_comes_back_at_the_end(browser: Any, tmp_path: Path) -> None:
+    from playwright.sync_api import expect
+
+    ds = make_fake_dataset(tmp_path / "demo", n_traj=5, n_pairs=2)
+    proc, base = _start_process(ds, extra=["--mode=ratings"])
+    try:
+        p = Page(browser, base)
+        p.login("dee")
+        view = p.page.locator("#ratings-view")
+        order = []
+        expect(view).to_have_attribute("data-traj-id", "t00000")
+        for key in ("3", "s", "3", "3", "3"):  # t00001 put off with "later"
+            order.append(view.get_attribute("data-traj-id"))
+            p.page.keyboard.press(key)
+            expect(view).not_to_have_attribute("data-traj-id", order[-1])
+        order.append(view.get_attribute("data-traj-id"))
+        assert order == ["t00000", "t00001", "t00002", "t00003", "t00004", "t00001"], order
+        p.close()
+    finally:
+        _stop(proc)
+
+
+def test_phone_shows_videos_and_answers_at_once_and_a_broken_video_stops_answers(
+        browser: Any, tmp_path: Path) -> None:
+    from playwright.sync_api import expect
+
+    ds = make_fake_dataset(tmp_path / "demo", n_traj=4, n_pairs=2)
+    proc, base = _start_process(ds)
+    try:
+        p = Page(browser, base)
+        p.page.set_viewport_size({"width": 390, "height": 844})
+        p.login("phil")
+        p.expect_pair("p00000", 0, 2)
+        p.wait_playing()
+        boxes = p.page.evaluate(
+            "() => [...document.querySelectorAll('#video-left, #video-right, "
+            "#pairs-view .answers button')].map(e => { const r = e.getBoundingClientRect();"
+            " return [e.id || e.dataset.answer, r.left, r.top, r.right, r.bottom]; })")
+        assert len(boxes) >= 6, boxes
+        for name, left, top, right, bottom in boxes:
+            assert 0 <= left and right <= 390 and 0 <= top and bottom <= 844, (name, boxes)
+        # the next pair's video is gone: answering is off except skip, and it says why
+        pair = S.load_label_dataset(ds).pair("p00001")
+        shown = {pair.a, pair.b} - set(p.expect_pair("p00000", 0, 2).values())
+        (ds / "videos" / f"{sorted(shown)[0]}.mp4").unlink()  # one not on screen now
+        p.page.keyboard.press("ArrowLeft")
+        p.expect_pair("p00001", 1, 2)
+        expect(p.page.locator("#status")).to_contain_text("did not load")
+        states = p.page.evaluate(
+            "() => [...document.querySelectorAll('#pairs-view .answers button')]"
+            ".map(b => [b.dataset.answer, b.disabled])")
+        assert {a: d for a, d in states} == {"left": True, "right": True, "tie": True,
+                                             "skip": False}, states
+        p.close()
+    finally:
+        _stop(proc)

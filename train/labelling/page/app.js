@@ -18,6 +18,7 @@
 
   const state = {
     info: null, mode: "pairs", labeller: null, item: null, shownAt: null, shownSig: null,
+    broken: false,
     busy: true, pending: null, timer: null,
     revising: false, // the shown item was answered before: the next answer replaces it
     last: null,      // id of the last item answered in this tab, for undo
@@ -43,9 +44,15 @@
     el.className = kind || "";
   }
 
+  // With a video that failed to load only "skip" / "later" stay live: nobody can judge
+  // a pair or a rating from one video or none.
+  const WITHOUT_VIDEO = ["skip", "later"];
+
   function setBusy(busy) {
     state.busy = busy;
-    document.querySelectorAll(".answers button").forEach((b) => { b.disabled = busy; });
+    document.querySelectorAll(".answers button").forEach((b) => {
+      b.disabled = busy || (state.broken && !WITHOUT_VIDEO.includes(b.dataset.answer));
+    });
   }
 
   function retryLater(fn) {
@@ -101,16 +108,21 @@
       this.stop();
       const token = ++this.token;
       this.videos = videos;
+      this.urls = urls;
       this.paused = false;
+      state.broken = false;
       let ready = 0;
       videos.forEach((v, i) => {
         v.loop = false;
         v.muted = true;
         v.onended = () => { if (token === this.token) this.maybeRestart(); };
         v.onerror = () => {
-          if (token === this.token) {
-            setStatus(`Video ${urls[i]} could not be played; press S to skip it.`, "error");
-          }
+          if (token !== this.token) return;
+          state.broken = true;
+          this.videos.forEach((w) => w.pause());
+          setBusy(state.busy);
+          setStatus(`Video ${urls[i]} did not load, so this item cannot be judged: press R `
+                    + "to try again, or S to skip it.", "error");
         };
         v.oncanplay = () => {
           v.oncanplay = null;
@@ -277,7 +289,9 @@
     if (r.ok || r.status === 409) {
       state.last = pending.id;
       setStatus(r.ok ? "Saved." : "Already saved.", "ok");
-      loadNext();
+      // On from the item just answered, so one put off with "later" comes back only
+      // after every other unanswered item (the end), not after the next answer.
+      loadNext({ after: pending.id });
     } else {
       setStatus(`Not saved: ${r.data.error}`, "error");
       setBusy(false);
@@ -298,7 +312,9 @@
     if (tag === "INPUT" || tag === "TEXTAREA" || !$("login").hidden) return;
     if (e.key === " " || e.key === "r" || e.key === "R") {
       e.preventDefault();
-      if (e.key === " ") player.togglePause(); else player.restart();
+      if (e.key === " ") player.togglePause();
+      else if (state.broken) player.load(player.videos, player.urls);  // try the videos again
+      else player.restart();
       return;
     }
     if (e.key === "Backspace" || e.key === "u" || e.key === "U") {
