@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from common.cli import ConfigError, parse_config
-from train.reward_train import (
+from train.reward import (
     RewardTrainConfig,
     evaluate_preferences,
     synthetic_preferences,
@@ -137,7 +137,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
     from train.dataset import load_dataset
     from train.pairs import random_pairs
     from train.raters import default_pool, expected_agreement, label_pairs, score_dataset
-    from train.reward_train import hand_step_stats, pair_table
+    from train.reward import hand_step_stats, pair_table
 
     ds = load_dataset(cfg.dataset)
     n_train = max(cfg.sizes)
@@ -237,7 +237,7 @@ def _traj_oracle(table: Any, scores: np.ndarray) -> float:
 
 
 def _oracle(table: Any, scores: np.ndarray) -> float:
-    from train.reward_train import oracle_accuracy
+    from train.reward import oracle_accuracy
 
     value = oracle_accuracy(table, np.arange(len(table)), scores)
     return float("nan") if value is None else value

@@ -19,7 +19,7 @@ LAYERS = [
      "scripted · rollout (evaluation, success) · render · fidelity", "#cfe2f3"),
     ("models", "reward_model (preference MLP ensemble, Bradley-Terry, LearnedReward)",
      "#d9ead3"),
-    ("train", "RL: sac · run_dir · distributed  |  reward_train\nhuman feedback: collect · "
+    ("train", "RL: sac · run_dir · distributed  |  reward/\nhuman feedback: collect · "
      "dataset · pairs · labels · raters · label_sim · labelling/", "#fff2cc"),
     ("eval", "evaluate (a run's success rate) · assess (success, simulated humanness, "
      "behaviour)", "#fce5cd"),

@@ -20,7 +20,7 @@ that SAC can use. Why the mean (``RewardModelConfig.aggregation``):
   constant factor ``k``, which the reward normalisation below removes anyway, so the
   learned ordering of trajectories and the policy SAC finds are the same.
 
-Two training modes use the same network (``train.reward_train``):
+Two training modes use the same network (``train.reward``):
 
 * ``classifier`` (the paper): every labelled trajectory gets the boolean "preferred
   over its pair" and ``sigmoid(logit)`` is fit with binary cross-entropy;

@@ -13,7 +13,7 @@ writes, so a killed stage is redone and a finished one is never redone::
     <rlhf run>/rlhf_config.json
     <rlhf run>/[round<r>/]dataset/         train.collect's dataset              DONE.json
                           dataset/labels/  sim_s<seed>.jsonl                    DONE.json
-                          reward_model/    train.reward_train's model           DONE.json
+                          reward_model/    train.reward's model                 DONE.json
                           sac/             SAC run                              DONE.json
                           eval/            assessment.json                      DONE.json
 

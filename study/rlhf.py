@@ -13,7 +13,7 @@ killed run continues:
    stochastic policy, each trajectory shown once, in random pairs);
 2. **label** them with the simulated rater pool (`train.label_sim`), unless
    ``--labels`` names people's labels from the labelling page;
-3. **reward**: train the preference classifier (`train.reward_train`);
+3. **reward**: train the preference classifier (`train.reward`);
 4. **sac**: SAC with the learned reward fused into the env step;
 5. **eval**: success over 1000 episodes, simulated humanness, behaviour measures
    (`eval.assess`).
@@ -45,7 +45,7 @@ from train import run_dir as rd
 from train import sac
 from train.collect import CollectConfig
 from train.label_sim import LabelSimConfig
-from train.reward_train import RewardTrainConfig
+from train.reward import RewardTrainConfig
 
 STAGES = ("collect", "label", "reward", "sac", "eval")
 VARIANTS = ("paper", "finetune")
@@ -180,7 +180,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
 
     from train.dataset import load_dataset
     from train.labels import read_labels
-    from train.reward_train import hand_step_stats, save_reward_model, train_reward_model
+    from train.reward import hand_step_stats, save_reward_model, train_reward_model
 
     if layout.is_done(out):
         _log(f"reward: {out} finished before, kept")
@@ -215,7 +215,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
 def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
     """The cup env with the trained preference reward fused into its step."""
     from mjx_stretch.rewards import HandCodedReward
-    from train.reward_train import load_reward_model
+    from train.reward import load_reward_model
 
     reward, params = load_reward_model(
         reward_model, hand=HandCodedReward(cfg.env.reward),

@@ -28,7 +28,7 @@ from models.reward_model import (
     with_blend,
 )
 from train.labels import PreferenceLabel
-from train.reward_train import (
+from train.reward import (
     RewardTrainConfig,
     load_reward_model,
     main,

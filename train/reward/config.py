@@ -1,0 +1,78 @@
+"""The reward model's training config, `RewardTrainConfig` (saved with the model), and
+its presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from common.cli import ConfigError
+from models.reward_model import MODES, RewardModelConfig, RewardModelError
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardTrainConfig:
+    """Everything that made a reward model (saved with it). Paths are for the CLI.
+
+    Architecture fields (``hidden_sizes`` .. ``use_next_obs``) are those of
+    :class:`models.reward_model.RewardModelConfig`, flat here so the command line reads
+    ``--ensemble=3`` rather than ``--model.ensemble=3``.
+    """
+
+    dataset: str = ""
+    labels: str = ""  # default: <dataset>/labels
+    out: str = ""  # default: runs/reward_models/<dataset name>
+    test_labels: str = ""  # optional extra held-out labels, reported as test_*
+    mode: str = "classifier"  # classifier (the paper) | bradley_terry (Christiano et al.)
+    include_ties: bool = False
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: str = "relu"
+    aggregation: str = "mean"
+    ensemble: int = 5
+    input_clip: float = 10.0
+    use_next_obs: bool = True
+    bootstrap: bool = False  # resample each member's training pairs (Christiano et al.)
+    val_fraction: float = 0.2  # used by one shared split (ensemble 1 or cross_validate=false)
+    cross_validate: bool = True  # ensemble > 1: member m validates on fold m of `ensemble`
+    min_pairs: int = 4  # fewer strict pairs than this cannot be split meaningfully
+    seed: int = 0
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-2
+    batch_size: int = 32  # pairs per minibatch
+    max_epochs: int = 300
+    patience: int = 30
+    match_hand_scale: bool = True  # map the learned reward onto the hand-coded reward's stats
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"--mode must be one of {MODES}, got {self.mode!r}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"--val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("batch_size", "max_epochs", "patience", "min_pairs", "ensemble"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.learning_rate <= 0 or self.weight_decay < 0:
+            raise ConfigError("--learning_rate must be > 0 and --weight_decay >= 0")
+        try:
+            self.model_config()
+        except RewardModelError as e:
+            raise ConfigError(str(e)) from None
+
+    @property
+    def folds(self) -> int:
+        """Number of cross-validation folds (0: one shared train/validation split)."""
+        return self.ensemble if self.cross_validate and self.ensemble >= 2 else 0
+
+    def model_config(self) -> RewardModelConfig:
+        """The architecture part, as stored with the model."""
+        return RewardModelConfig(hidden_sizes=tuple(self.hidden_sizes),
+                                 activation=self.activation, aggregation=self.aggregation,
+                                 ensemble=self.ensemble, input_clip=self.input_clip,
+                                 use_next_obs=self.use_next_obs)
+
+
+PRESETS: dict[str, Callable[[], RewardTrainConfig]] = {
+    # The model is tiny either way; the presets differ in how long training may run.
+    "cpu": RewardTrainConfig,
+    "gpu": lambda: RewardTrainConfig(max_epochs=500, patience=50),
+}
