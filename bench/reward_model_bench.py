@@ -34,6 +34,7 @@ import jax
 import numpy as np
 
 from common.cli import ConfigError, parse_config
+from models.reward_model import RewardModelConfig
 from train.reward import (
     RewardTrainConfig,
     evaluate_preferences,
@@ -103,9 +104,10 @@ def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
     results = []
     for mode in cfg.modes:
         for ens in cfg.ensembles:
-            tc = RewardTrainConfig(mode=mode, ensemble=ens, hidden_sizes=cfg.hidden_sizes,
-                                   batch_size=cfg.batch_size, max_epochs=cfg.epochs,
-                                   patience=cfg.epochs, use_next_obs=cfg.use_next_obs)
+            model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
+                                      use_next_obs=cfg.use_next_obs)
+            tc = RewardTrainConfig(mode=mode, model=model, batch_size=cfg.batch_size,
+                                   max_epochs=cfg.epochs, patience=cfg.epochs)
             r = train_reward_model(data.obs, data.actions, data.traj_ids, data.labels, tc,
                                    hand=_NoHand(), log=None)
             m = r.metrics
@@ -182,10 +184,10 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
             tr_oracle = np.asarray([by_id[t] for t in tr.ids])
             for mode in cfg.modes:
                 for ens in cfg.ensembles:
-                    tc = RewardTrainConfig(mode=mode, ensemble=ens, seed=seed,
-                                           hidden_sizes=cfg.hidden_sizes,
-                                           batch_size=cfg.batch_size,
-                                           use_next_obs=cfg.use_next_obs)
+                    model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
+                                              use_next_obs=cfg.use_next_obs)
+                    tc = RewardTrainConfig(mode=mode, model=model, seed=seed,
+                                           batch_size=cfg.batch_size)
                     t0 = time.perf_counter()
                     r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
                                            tr_labels, tc, hand=_NoHand(), hand_stats=hand_stats,

@@ -62,7 +62,11 @@ def _parse_value(text: str, annotation: Any, name: str) -> Any:
 
 
 def override(config: T, overrides: Mapping[str, str]) -> T:
-    """Return ``config`` with dotted-path string overrides applied and type-checked."""
+    """Return ``config`` with dotted-path string overrides applied and type-checked.
+
+    A nested config's own check (a ValueError from its ``__post_init__``, e.g.
+    ``RewardModelError``) is a ConfigError here, naming the group: ``in --model.*: ...``.
+    """
     nested: dict[str, dict[str, str]] = {}
     direct: dict[str, Any] = {}
     fields = {f.name: f for f in dataclasses.fields(config)}  # type: ignore[arg-type]
@@ -84,7 +88,7 @@ def override(config: T, overrides: Mapping[str, str]) -> T:
     for head, sub in nested.items():
         try:
             direct[head] = override(getattr(config, head), sub)
-        except ConfigError as e:
+        except ValueError as e:  # ConfigError, or the nested config's own check
             raise ConfigError(f"in --{head}.*: {e}") from None
     return dataclasses.replace(config, **direct)  # type: ignore[type-var]
 

@@ -228,14 +228,14 @@ def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
     """The hand-coded reward dressed as a `LearnedReward` (blend 1 / 0, untrained MLP).
 
     Same reward values as the plain env, but the same reward-function class and
-    parameter shapes as every learned reward of ``cfg.reward``'s architecture: a SAC
+    parameter shapes as every learned reward of architecture ``cfg.reward.model``: a SAC
     trainer built on it also trains on any learned reward without compiling again.
     """
     from mjx_stretch.rewards import HandCodedReward
     from models.reward_model import LearnedReward
 
     obs_size = CupPlacementEnv(cfg.env).observation_size
-    reward = LearnedReward(cfg.reward.model_config(), obs_size=obs_size, action_size=6,
+    reward = LearnedReward(cfg.reward.model, obs_size=obs_size, action_size=6,
                            hand=HandCodedReward(cfg.env.reward), hand_weight=1.0,
                            learned_weight=0.0)
     return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=reward.init_params())

@@ -21,6 +21,8 @@ def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
     (("study.rlhf", "--variant=finetune", "--baseline_run=nowhere", "--run_dir=r"),
      "nowhere"),
     (("study.rlhf", "--dataset=no/such/dataset", "--run_dir=r"), "--dataset=no/such/dataset"),
+    (("study.rlhf", "--reward.model.ensemble=0", "--run_dir=r"),
+     "in --reward.*: in --model.*: ensemble must be >= 1, got 0"),
     (("study.baseline", "--sac.learning_rate=-1", "--run_root=r"), "learning_rate"),
     (("study.baseline", "--sac.num_envs=1073741824", "--sac.max_replay_size=2147483648",
       "--sac.batch_size=1024", "--run_root=r"), "GiB free"),

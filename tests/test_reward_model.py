@@ -39,7 +39,8 @@ from train.reward import (
 )
 
 OBS, ACT, T = 6, 6, 10
-SMALL = dict(hidden_sizes=(32, 32), batch_size=32, max_epochs=60, patience=15, ensemble=1)
+SMALL = dict(model=RewardModelConfig(hidden_sizes=(32, 32), ensemble=1), batch_size=32,
+             max_epochs=60, patience=15)
 
 
 class Ctx(NamedTuple):
@@ -117,7 +118,8 @@ def test_learns_hidden_score_above_chance(data, trained, mode) -> None:
 
 
 def test_cross_validated_ensemble_members_normalised_separately(data) -> None:
-    result = fit(data, mode="bradley_terry", ensemble=3, max_epochs=20)
+    result = fit(data, mode="bradley_terry", max_epochs=20,
+                 model=dataclasses.replace(SMALL["model"], ensemble=3))
     m = result.metrics
     # Three folds: every strict label is held out by exactly one member.
     assert m["cv_folds"] == 3 and len(m["val_member_accuracy"]) == 3
@@ -204,8 +206,8 @@ def test_bad_inputs_name_the_cause(data) -> None:
         train_reward_model(obs, act, ids, few, cfg, hand=StandInHand(), log=None)
     with pytest.raises(RewardModelError, match="need at least 5 for 5-fold"):
         four = [_label(i, ids[2 * i], ids[2 * i + 1], "right") for i in range(4)]
-        train_reward_model(obs, act, ids, four, dataclasses.replace(cfg, ensemble=5),
-                           hand=StandInHand(), log=None)
+        five = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, ensemble=5))
+        train_reward_model(obs, act, ids, four, five, hand=StandInHand(), log=None)
     with pytest.raises(RewardModelError, match=r"obs \(20, 11, 6\) and actions"):
         train_reward_model(obs, act[:, :5], ids, few, cfg, hand=StandInHand(), log=None)
 
@@ -227,6 +229,21 @@ def test_save_load_round_trip(tmp_path, trained) -> None:
     np.testing.assert_array_equal(np.asarray(before[1]["learned"]),
                                   np.asarray(after[1]["learned"]))
     assert jax.tree.structure(params) == jax.tree.structure(trained.params)
+
+
+def test_model_directory_with_a_flat_train_config_loads(tmp_path, trained) -> None:
+    """Directories written before the architecture was nested in the training config
+    hold it flat in ``train_config``; loading reads the ``model`` block only."""
+    out = save_reward_model(tmp_path / "rm", trained, plot=False)
+    meta_path = out / "reward_model.json"
+    meta = json.loads(meta_path.read_text())
+    tc = meta["train_config"]
+    meta["train_config"] = {**{k: v for k, v in tc.items() if k != "model"}, **tc["model"]}
+    meta_path.write_text(json.dumps(meta))
+    reward, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS, action_size=ACT)
+    assert reward.config == trained.reward.config
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(trained.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_model_saved_on_another_device_layout_loads(tmp_path, trained) -> None:
@@ -339,11 +356,17 @@ def test_cli_trains_from_a_dataset_directory(tmp_path, capsys) -> None:
                      "left" if score[2 * i] > score[2 * i + 1] else "right") for i in range(20)]
     append_records(Path(root) / "labels" / "sim.jsonl", labels)
     out = tmp_path / "rm"
-    code = main([f"--dataset={root}", f"--out={out}", "--max_epochs=5", "--hidden_sizes=16,16",
-                 "--mode=bradley_terry"])
+    code = main([f"--dataset={root}", f"--out={out}", "--max_epochs=5",
+                 "--model.hidden_sizes=16,16", "--mode=bradley_terry"])
     assert code == 0, capsys.readouterr().err
     reward, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS)
     assert params.norm.obs_mean.shape == (OBS,)
     assert main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"]) == 1
     assert main(["--dataset=x", "--no_such_option=1"]) == 2
     assert "no_such_option" in capsys.readouterr().err
+    # The architecture is the nested --model.*: its own check names it, in one line.
+    assert main(["--dataset=x", "--model.ensemble=0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: in --model.*: ensemble must be >= 1, got 0", err
+    assert main(["--dataset=x", "--ensemble=3"]) == 2  # the old flat option is refused
+    assert "unknown option --ensemble" in capsys.readouterr().err

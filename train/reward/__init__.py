@@ -1,8 +1,8 @@
 """Train the preference reward model; save and load it with orbax.
 
     python -m train.reward --dataset=datasets/NAME [--labels=datasets/NAME/labels]
-        --out=runs/.../reward_model [--mode=classifier|bradley_terry] [--ensemble=3]
-        [--include_ties=false] [--test_labels=...] [--hidden_sizes=64,64] ...
+        --out=runs/.../reward_model [--mode=classifier|bradley_terry] [--model.ensemble=3]
+        [--include_ties=false] [--test_labels=...] [--model.hidden_sizes=64,64] ...
 
 What it does, and why:
 

@@ -7,16 +7,15 @@ import dataclasses
 from collections.abc import Callable
 
 from common.cli import ConfigError
-from models.reward_model import MODES, RewardModelConfig, RewardModelError
+from models.reward_model import MODES, RewardModelConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class RewardTrainConfig:
     """Everything that made a reward model (saved with it). Paths are for the CLI.
 
-    Architecture fields (``hidden_sizes`` .. ``use_next_obs``) are those of
-    :class:`models.reward_model.RewardModelConfig`, flat here so the command line reads
-    ``--ensemble=3`` rather than ``--model.ensemble=3``.
+    The architecture is ``model``, the :class:`models.reward_model.RewardModelConfig`
+    stored with the model: ``--model.ensemble=3``, ``--model.hidden_sizes=64,64``.
     """
 
     dataset: str = ""
@@ -25,12 +24,7 @@ class RewardTrainConfig:
     test_labels: str = ""  # optional extra held-out labels, reported as test_*
     mode: str = "classifier"  # classifier (the paper) | bradley_terry (Christiano et al.)
     include_ties: bool = False
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "relu"
-    aggregation: str = "mean"
-    ensemble: int = 5
-    input_clip: float = 10.0
-    use_next_obs: bool = True
+    model: RewardModelConfig = dataclasses.field(default_factory=RewardModelConfig)
     bootstrap: bool = False  # resample each member's training pairs (Christiano et al.)
     val_fraction: float = 0.2  # used by one shared split (ensemble 1 or cross_validate=false)
     cross_validate: bool = True  # ensemble > 1: member m validates on fold m of `ensemble`
@@ -48,27 +42,16 @@ class RewardTrainConfig:
             raise ConfigError(f"--mode must be one of {MODES}, got {self.mode!r}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"--val_fraction must be in (0, 1), got {self.val_fraction}")
-        for name in ("batch_size", "max_epochs", "patience", "min_pairs", "ensemble"):
+        for name in ("batch_size", "max_epochs", "patience", "min_pairs"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if self.learning_rate <= 0 or self.weight_decay < 0:
             raise ConfigError("--learning_rate must be > 0 and --weight_decay >= 0")
-        try:
-            self.model_config()
-        except RewardModelError as e:
-            raise ConfigError(str(e)) from None
 
     @property
     def folds(self) -> int:
         """Number of cross-validation folds (0: one shared train/validation split)."""
-        return self.ensemble if self.cross_validate and self.ensemble >= 2 else 0
-
-    def model_config(self) -> RewardModelConfig:
-        """The architecture part, as stored with the model."""
-        return RewardModelConfig(hidden_sizes=tuple(self.hidden_sizes),
-                                 activation=self.activation, aggregation=self.aggregation,
-                                 ensemble=self.ensemble, input_clip=self.input_clip,
-                                 use_next_obs=self.use_next_obs)
+        return self.model.ensemble if self.cross_validate and self.model.ensemble >= 2 else 0
 
 
 PRESETS: dict[str, Callable[[], RewardTrainConfig]] = {

@@ -170,7 +170,7 @@ def train_reward_model(
     obs = np.asarray(obs, np.float32)
     actions = np.asarray(actions, np.float32)
     _check_arrays(obs, actions, traj_ids)
-    cfg = config.model_config()
+    cfg = config.model
     n, t1, d = obs.shape
     horizon, a_size = t1 - 1, actions.shape[-1]
 
