@@ -34,7 +34,8 @@ import jax
 import numpy as np
 
 from common.cli import ConfigError, parse_config
-from train.reward_train import (
+from models.reward_model import RewardModelConfig
+from train.reward import (
     RewardTrainConfig,
     evaluate_preferences,
     synthetic_preferences,
@@ -103,9 +104,10 @@ def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
     results = []
     for mode in cfg.modes:
         for ens in cfg.ensembles:
-            tc = RewardTrainConfig(mode=mode, ensemble=ens, hidden_sizes=cfg.hidden_sizes,
-                                   batch_size=cfg.batch_size, max_epochs=cfg.epochs,
-                                   patience=cfg.epochs, use_next_obs=cfg.use_next_obs)
+            model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
+                                      use_next_obs=cfg.use_next_obs)
+            tc = RewardTrainConfig(mode=mode, model=model, batch_size=cfg.batch_size,
+                                   max_epochs=cfg.epochs, patience=cfg.epochs)
             r = train_reward_model(data.obs, data.actions, data.traj_ids, data.labels, tc,
                                    hand=_NoHand(), log=None)
             m = r.metrics
@@ -137,7 +139,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
     from train.dataset import load_dataset
     from train.pairs import random_pairs
     from train.raters import default_pool, expected_agreement, label_pairs, score_dataset
-    from train.reward_train import hand_step_stats, pair_table
+    from train.reward import hand_step_stats, pair_table
 
     ds = load_dataset(cfg.dataset)
     n_train = max(cfg.sizes)
@@ -182,10 +184,10 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
             tr_oracle = np.asarray([by_id[t] for t in tr.ids])
             for mode in cfg.modes:
                 for ens in cfg.ensembles:
-                    tc = RewardTrainConfig(mode=mode, ensemble=ens, seed=seed,
-                                           hidden_sizes=cfg.hidden_sizes,
-                                           batch_size=cfg.batch_size,
-                                           use_next_obs=cfg.use_next_obs)
+                    model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
+                                              use_next_obs=cfg.use_next_obs)
+                    tc = RewardTrainConfig(mode=mode, model=model, seed=seed,
+                                           batch_size=cfg.batch_size)
                     t0 = time.perf_counter()
                     r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
                                            tr_labels, tc, hand=_NoHand(), hand_stats=hand_stats,
@@ -237,7 +239,7 @@ def _traj_oracle(table: Any, scores: np.ndarray) -> float:
 
 
 def _oracle(table: Any, scores: np.ndarray) -> float:
-    from train.reward_train import oracle_accuracy
+    from train.reward import oracle_accuracy
 
     value = oracle_accuracy(table, np.arange(len(table)), scores)
     return float("nan") if value is None else value
