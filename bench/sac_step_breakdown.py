@@ -15,7 +15,7 @@ From these: one gradient update costs ``(t(U) - t(1)) / (U - 1)``, and the rest 
 our step (replay, normalizer, metrics) ``t(1) - t(acting) - one update``.
 
     python -m bench.sac_step_breakdown                  # cup env, GPU preset sizes
-    python -m bench.sac_step_breakdown --preset=cpu     # this CPU: a few minutes
+    python -m bench.sac_step_breakdown --preset=cpu     # a 2-core CPU: a few minutes
 """
 
 from __future__ import annotations
