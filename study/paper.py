@@ -15,15 +15,15 @@
    behaviour measures;
 5. ``report.md`` and ``report.html`` in the run directory, with each table beside the
    paper's numbers, the figures, the configs and the versions.
+
+This module runs the stages (and keeps each policy's assessment); the tables are
+`study.tables`, the report and its media `study.report`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import html
 import json
-import platform
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from common import cli, io
-from common.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
 from mjx_stretch.env import EnvConfig
 from study import layout
+from study.report import render_media, versions, write_report
 from train import run_dir as rd
 from train import sac
 
@@ -84,12 +84,6 @@ class PaperConfig:
     def policy_list(self) -> tuple[str, ...]:
         return tuple(p.strip() for p in self.policies.split(",") if p.strip())
 
-
-
-def _p(p: float) -> str:
-    """'= 0.0012' or '< 1e-300' after a p in a table cell."""
-    text = format_p(p)
-    return text if text.startswith("<") else f"= {text}"
 
 def cpu_config() -> PaperConfig:
     """A full report within minutes on two CPU cores (the numbers mean little)."""
@@ -244,298 +238,6 @@ def assess(assessor: Any, policies: dict[str, Path | None], root: Path) -> dict[
         _log(f"assess {name}: success {res['success']['success_rate']:.1%} over "
              f"{res['success']['n_episodes']}, humanness {res['humanness']['mean']:.2f}")
     return results
-
-
-def render_media(cfg: PaperConfig, root: Path, results: dict[str, Any]) -> None:
-    """Frame strips (the paper's Figs. 1-2) and videos from the kept episodes.
-
-    Needs an OpenGL context (``MUJOCO_GL=egl``); where there is none (the GPU machine
-    here) the report is written without them and ``--render_only=true`` adds them later.
-    """
-    for name, res in results.items():
-        data = np.load(root / res["episodes"])
-        strip = root / layout.MEDIA / f"{name}_strip.png"
-        video = root / layout.MEDIA / f"{name}.mp4"
-        frame_strip(data["qpos"][0], data["goal_pos"][0], cfg.env, strip)
-        write_policy_video(data["qpos"], data["goal_pos"], cfg.env, video)
-
-
-def frame_strip(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig, path: Path,
-                n_frames: int = 6) -> Path:
-    """Frames of one rollout side by side."""
-    import mediapy
-
-    from mjx_stretch.render import render_trajectory
-
-    idx = np.linspace(0, len(qpos) - 1, n_frames).round().astype(int)
-    frames = render_trajectory(qpos[idx], goal, env_cfg, height=180, width=240)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    io.atomic_write(path, lambda tmp: mediapy.write_image(tmp, np.concatenate(list(frames),
-                                                                        axis=1)))
-    return path
-
-
-def write_policy_video(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig,
-                       path: Path) -> Path:
-    from mjx_stretch.render import render_trajectories, tile, write_video
-
-    return write_video(path, tile(render_trajectories(qpos, goal, env_cfg)),
-                       fps=1.0 / env_cfg.control_dt)
-
-
-# ------------------------------------------------------------------------------ tables
-POLICY_LABELS = {
-    "baseline": "Without human feedback (SAC, hand-coded reward)",
-    "rlhf_small": "RLHF, 100 preferences (paper's method)",
-    "rlhf_large": "RLHF, 1000 preferences (paper's method)",
-    "ours": "Ours: RLHF as fine-tuning of the baseline, hand-coded + learned reward",
-    "scripted": "Scripted pick-and-place (reference, not learned)",
-}
-
-
-def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
-    paper = {"baseline": PAPER["success"]["baseline"], "rlhf_small": PAPER["success"][
-        "rlhf_100"], "rlhf_large": PAPER["success"]["rlhf_1000"]}
-    base = results["baseline"]
-    b20 = base["trials"]["successes"], base["trials"]["n"]
-    bN = _count(base)
-    header = ["policy", "paper (20 trials)", f"first {b20[1]} of the {bN[1]} episodes",
-              f"{bN[1]} episodes (95% CI)",
-              f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}"]
-    rows, stats = [], {}
-    for name, res in results.items():
-        t = res["trials"]
-        k, n = _count(res)
-        lo, hi = wilson_interval(k, n)
-        p_paper = paper.get(name)
-        cells = [POLICY_LABELS.get(name, name),
-                 f"{p_paper[0] / p_paper[1]:.0%}" if p_paper else "-",
-                 f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
-                 f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
-        if name == "baseline":
-            cells += ["-", "-"]
-        else:
-            z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
-            zN = two_proportion_z_test(*bN, k, n)
-            stats[name] = {"z20": dataclasses.asdict(z20), "zN": dataclasses.asdict(zN)}
-            cells += [f"z = {z20.z:.2f}, p {_p(z20.p_value)}",
-                      f"z = {zN.z:.2f}, p {_p(zN.p_value)}"]
-        rows.append(cells)
-    return header, rows, stats
-
-
-def _count(res: dict[str, Any]) -> tuple[int, int]:
-    s = res["success"]
-    return int(s["successes"]), int(s["n_episodes"])
-
-
-def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
-    # The paper rated one RLHF policy (people, 1-5); its number stands beside both of
-    # ours, marked, and every rating of ours is a simulated rater's.
-    paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
-        "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
-    base = results["baseline"]["humanness"]["ratings"]
-    header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
-              "Student t vs baseline", "Welch t vs baseline",
-              "simulated raters' score, rated episodes"]
-    rows, stats = [], {}
-    for name, res in results.items():
-        h = res["humanness"]
-        p = paper.get(name)
-        paper_cell = f"{p[0]:.2f} ({p[1]:.2f})" if p else "-"
-        if name in ("rlhf_small", "rlhf_large"):
-            paper_cell += " (its one RLHF policy)"
-        cells = [POLICY_LABELS.get(name, name), paper_cell,
-                 f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
-        if name == "baseline" or h["n"] < 2 or len(base) < 2:
-            cells += ["-", "-"]
-        else:
-            t = t_tests(h["ratings"], base)
-            stats[name] = dataclasses.asdict(t)
-            cells += [f"t = {t.student_t:.2f}, p {_p(t.student_p)}",
-                      f"t = {t.welch_t:.2f}, p {_p(t.welch_p)}"]
-        cells.append(f"{h['score_mean']:.2f}")
-        rows.append(cells)
-    return header, rows, stats
-
-
-def table_behaviour(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    keys = [("max_tilt_deg", "max tilt (deg)", "{:.1f}"),
-            ("lifted_fraction", "travel lifted", "{:.0%}"),
-            ("cup_path_m", "cup path (m)", "{:.2f}"),
-            ("path_efficiency", "path efficiency", "{:.2f}"),
-            ("gripper_jerk", "gripper jerk (m/s^3)", "{:.1f}"),
-            ("knocked_over", "knocked over", "{:.0%}"),
-            ("time_to_place_s", "time to place (s)", "{:.1f}")]
-    header = ["policy"] + [k[1] for k in keys]
-    rows = []
-    for name, res in results.items():
-        b = res["behaviour"]
-        rows.append([POLICY_LABELS.get(name, name)] + [
-            fmt.format(b[k]) if _finite(b.get(k)) else "-" for k, _, fmt in keys])
-    return header, rows
-
-
-# ------------------------------------------------------------------------------ report
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _html_table(header: list[str], rows: list[list[str]]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
-                   for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def versions() -> dict[str, str]:
-    import importlib.metadata as md
-
-    import jax
-
-    out = {"python": platform.python_version(), "device": jax.devices()[0].device_kind,
-           "backend": jax.default_backend()}
-    for pkg in ("jax", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint",
-                "numpy", "scipy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
-
-
-def write_report(root: Path, cfg: PaperConfig, results: dict[str, Any],
-                 runs: dict[str, Path], wall_s: float, preset: str,
-                 trained_on: Sequence[dict[str, Any]] = (),
-                 vers: dict[str, str] | None = None) -> tuple[Path, Path]:
-    """report.md and report.html side by side, from the same blocks.
-
-    ``trained_on``: the calls that trained (``timing.json``), whose machine the report
-    names - a report re-rendered on a CPU machine still says where the numbers came from.
-    ``vers``: this machine's `versions()`.
-    """
-    media = root / layout.MEDIA
-    media.mkdir(parents=True, exist_ok=True)
-    figures = []
-    for name, run in runs.items():
-        for src, label in ((run / "reward_curve.png", "reward and success curve"),
-                           (run / "reward_model" / "accuracy.png", "classifier accuracy"),
-                           (run / "round0" / "reward_model" / "accuracy.png",
-                            "classifier accuracy, round 0"),
-                           (run / "sac" / "reward_curve.png", "reward and success curve"),
-                           (run / "round1" / "sac" / "reward_curve.png",
-                            "reward and success curve, round 1")):
-            if src.exists():
-                dst = media / f"{name}_{src.parent.name}_{src.name}"
-                shutil.copyfile(src, dst)
-                figures.append((f"{POLICY_LABELS.get(name, name)}: {label}", dst))
-    t1h, t1r, t1s = table_one(results)
-    t2h, t2r, t2s = table_two(results)
-    tbh, tbr = table_behaviour(results)
-    acc_rows = []
-    for name, run in runs.items():
-        for mpath in sorted(run.glob("**/reward_model/metrics.json")):
-            m = json.loads(mpath.read_text())
-            n_pairs = m.get("n_pairs", m.get("labels", {}).get("strict", "?"))
-            paper_acc = {"rlhf_small": PAPER["classifier_accuracy"][100],
-                         "rlhf_large": PAPER["classifier_accuracy"][1000]}.get(name)
-            # The raters' own agreement with their noise-free score on the same
-            # held-out pairs; else the pool's expected agreement on the dataset.
-            ceiling = m.get("val_oracle_accuracy")
-            agreement = sorted((mpath.parent.parent / "dataset" / "eval").glob(
-                "sim_agreement_s*.json"))
-            if ceiling is None and agreement:
-                ceiling = json.loads(agreement[0].read_text()).get("agreement_ceiling")
-            acc_rows.append([
-                f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
-                f"{paper_acc:.1%}" if paper_acc else "-",
-                _pct(m.get("val_accuracy")), _pct(ceiling)])
-    stats = {"table_one": t1s, "table_two": t2s}
-    vers = vers or versions()
-    io.write_json(root / layout.RESULTS_FILE, {"results": results, "stats": stats,
-                                                 "config": cli.to_dict(cfg),
-                                                 "versions": vers, "wall_s": wall_s,
-                                                 "calls": list(trained_on)})
-    trained = [c["versions"] for c in trained_on]
-    devices = sorted({f"{v['device']} ({v['backend']})" for v in trained})
-    where = ", ".join(devices) or f"{vers['device']} ({vers['backend']})"
-    n_calls = f" over {len(trained_on)} calls" if len(trained_on) > 1 else ""
-    blocks: list[tuple[str, Any]] = [
-        ("h1", "Reproducing 'RLHF for a Stretch RE1 cup task' in JAX"),
-        ("p", f"Preset `{preset}`; trained on {where}; wall-clock {wall_s / 60:.1f} min "
-              f"for the whole study{n_calls}; this report written on {vers['device']} "
-              f"({vers['backend']}). Every humanness rating here is simulated: people are "
-              "modelled by the simulated rater pool of docs/RATERS.md. The paper's 20 "
-              "trials are, here, the first 20 of each policy's evaluation episodes; the "
-              "paper rated one RLHF policy, so its rating stands beside both of ours."),
-        ("h2", "Table I: task success"),
-        ("table", (t1h, t1r)),
-        ("h2", "Table II: humanness (1-5)"),
-        ("table", (t2h, t2r)),
-        ("h2", "Preference classifier: held-out accuracy"),
-        ("table", (["model", "pairs", "paper", "held-out accuracy",
-                    "raters' own agreement ceiling"], acc_rows)),
-        ("h2", "How each policy moved the cup"),
-        ("table", (tbh, tbr)),
-        ("h2", "Figures"),
-    ]
-    for caption, path in figures:
-        blocks.append(("img", (caption, path.relative_to(root))))
-    for name in results:
-        strip, video = media / f"{name}_strip.png", media / f"{name}.mp4"
-        if strip.exists():
-            blocks.append(("img", (f"{POLICY_LABELS.get(name, name)}: one rollout",
-                                   strip.relative_to(root))))
-        if video.exists():
-            blocks.append(("video", (POLICY_LABELS.get(name, name), video.relative_to(root))))
-    blocks += [("h2", "Configuration"), ("pre", json.dumps(cli.to_dict(cfg), indent=1)),
-               ("h2", "Versions"),
-               ("pre", json.dumps({"training": trained[-1] if trained else vers,
-                                   "report": vers}, indent=1))]
-    md_lines, html_parts = [], []
-    for kind, value in blocks:
-        if kind in ("h1", "h2"):
-            md_lines.append(("# " if kind == "h1" else "## ") + value)
-            html_parts.append(f"<{kind}>{html.escape(value)}</{kind}>")
-        elif kind == "p":
-            md_lines.append(value)
-            html_parts.append(f"<p>{html.escape(value)}</p>")
-        elif kind == "table":
-            md_lines.append(_md_table(*value))
-            html_parts.append(_html_table(*value))
-        elif kind == "img":
-            md_lines.append(f"![{value[0]}]({value[1]})")
-            html_parts.append(f"<figure><img src='{value[1]}' alt='{html.escape(value[0])}'>"
-                              f"<figcaption>{html.escape(value[0])}</figcaption></figure>")
-        elif kind == "video":
-            md_lines.append(f"[video: {value[0]}]({value[1]})")
-            html_parts.append(f"<figure><video src='{value[1]}' controls loop muted "
-                              f"width='480'></video><figcaption>{html.escape(value[0])}"
-                              "</figcaption></figure>")
-        elif kind == "pre":
-            md_lines.append(f"```\n{value}\n```")
-            html_parts.append(f"<pre>{html.escape(value)}</pre>")
-        md_lines.append("")
-    md_path, html_path = root / layout.REPORT_MD, root / layout.REPORT_HTML
-    io.write_text(md_path, "\n".join(md_lines))
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
-             "padding:4px 8px;font-size:14px}th{background:#eee}img{max-width:100%}"
-             "pre{background:#f6f6f6;padding:1em;overflow:auto;font-size:12px}")
-    io.write_text(html_path, f"<!doctype html><html><head><meta charset='utf-8'><title>"
-                         f"RLHF Stretch report</title><style>{style}</style></head><body>"
-                         + "\n".join(html_parts) + "</body></html>")
-    return md_path, html_path
-
-
-def _finite(x: Any) -> bool:
-    return isinstance(x, (int, float)) and bool(np.isfinite(x))
-
-
-def _pct(x: Any) -> str:
-    return f"{float(x):.1%}" if _finite(x) else "-"
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

@@ -15,7 +15,7 @@ import shutil
 import pytest
 
 from common import cli
-from study import paper, rlhf
+from study import paper, rlhf, tables
 
 TOY = [
     "--env.episode_length=80", "--small_pairs=6", "--large_pairs=10", "--eval_episodes=16",
@@ -94,7 +94,7 @@ def _check_tables_against_results(md: str, saved: dict) -> None:
     """Every cell of Tables I and II is the results file's number, and the paper's
     numbers stand on exactly the rows the paper reported."""
     res = saved["results"]
-    label = {paper.POLICY_LABELS[k]: k for k in res}
+    label = {tables.POLICY_LABELS[k]: k for k in res}
     t1 = _md_table(md, "Table I: task success")
     assert {label[r["policy"]] for r in t1} == set(res)
     for row in t1:

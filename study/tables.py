@@ -1,0 +1,120 @@
+"""The study's tables: Table I (task success), Table II (humanness) and the behaviour
+measures, each a header, rows of cells and (Tables I-II) the tests' statistics.
+
+Pure functions of the results dict (`study.paper.assess`); no file IO. `study.report`
+writes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from common.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
+
+POLICY_LABELS = {
+    "baseline": "Without human feedback (SAC, hand-coded reward)",
+    "rlhf_small": "RLHF, 100 preferences (paper's method)",
+    "rlhf_large": "RLHF, 1000 preferences (paper's method)",
+    "ours": "Ours: RLHF as fine-tuning of the baseline, hand-coded + learned reward",
+    "scripted": "Scripted pick-and-place (reference, not learned)",
+}
+
+
+def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    paper = {"baseline": PAPER["success"]["baseline"], "rlhf_small": PAPER["success"][
+        "rlhf_100"], "rlhf_large": PAPER["success"]["rlhf_1000"]}
+    base = results["baseline"]
+    b20 = base["trials"]["successes"], base["trials"]["n"]
+    bN = _count(base)
+    header = ["policy", "paper (20 trials)", f"first {b20[1]} of the {bN[1]} episodes",
+              f"{bN[1]} episodes (95% CI)",
+              f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}"]
+    rows, stats = [], {}
+    for name, res in results.items():
+        t = res["trials"]
+        k, n = _count(res)
+        lo, hi = wilson_interval(k, n)
+        p_paper = paper.get(name)
+        cells = [POLICY_LABELS.get(name, name),
+                 f"{p_paper[0] / p_paper[1]:.0%}" if p_paper else "-",
+                 f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
+                 f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
+        if name == "baseline":
+            cells += ["-", "-"]
+        else:
+            z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
+            zN = two_proportion_z_test(*bN, k, n)
+            stats[name] = {"z20": dataclasses.asdict(z20), "zN": dataclasses.asdict(zN)}
+            cells += [f"z = {z20.z:.2f}, p {_p(z20.p_value)}",
+                      f"z = {zN.z:.2f}, p {_p(zN.p_value)}"]
+        rows.append(cells)
+    return header, rows, stats
+
+
+def _count(res: dict[str, Any]) -> tuple[int, int]:
+    s = res["success"]
+    return int(s["successes"]), int(s["n_episodes"])
+
+
+def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    # The paper rated one RLHF policy (people, 1-5); its number stands beside both of
+    # ours, marked, and every rating of ours is a simulated rater's.
+    paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
+        "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
+    base = results["baseline"]["humanness"]["ratings"]
+    header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
+              "Student t vs baseline", "Welch t vs baseline",
+              "simulated raters' score, rated episodes"]
+    rows, stats = [], {}
+    for name, res in results.items():
+        h = res["humanness"]
+        p = paper.get(name)
+        paper_cell = f"{p[0]:.2f} ({p[1]:.2f})" if p else "-"
+        if name in ("rlhf_small", "rlhf_large"):
+            paper_cell += " (its one RLHF policy)"
+        cells = [POLICY_LABELS.get(name, name), paper_cell,
+                 f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
+        if name == "baseline" or h["n"] < 2 or len(base) < 2:
+            cells += ["-", "-"]
+        else:
+            t = t_tests(h["ratings"], base)
+            stats[name] = dataclasses.asdict(t)
+            cells += [f"t = {t.student_t:.2f}, p {_p(t.student_p)}",
+                      f"t = {t.welch_t:.2f}, p {_p(t.welch_p)}"]
+        cells.append(f"{h['score_mean']:.2f}")
+        rows.append(cells)
+    return header, rows, stats
+
+
+def table_behaviour(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    keys = [("max_tilt_deg", "max tilt (deg)", "{:.1f}"),
+            ("lifted_fraction", "travel lifted", "{:.0%}"),
+            ("cup_path_m", "cup path (m)", "{:.2f}"),
+            ("path_efficiency", "path efficiency", "{:.2f}"),
+            ("gripper_jerk", "gripper jerk (m/s^3)", "{:.1f}"),
+            ("knocked_over", "knocked over", "{:.0%}"),
+            ("time_to_place_s", "time to place (s)", "{:.1f}")]
+    header = ["policy"] + [k[1] for k in keys]
+    rows = []
+    for name, res in results.items():
+        b = res["behaviour"]
+        rows.append([POLICY_LABELS.get(name, name)] + [
+            fmt.format(b[k]) if _finite(b.get(k)) else "-" for k, _, fmt in keys])
+    return header, rows
+
+
+def _p(p: float) -> str:
+    """'= 0.0012' or '< 1e-300' after a p in a table cell."""
+    text = format_p(p)
+    return text if text.startswith("<") else f"= {text}"
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and bool(np.isfinite(x))
+
+
+def pct(x: Any) -> str:
+    return f"{float(x):.1%}" if _finite(x) else "-"
