@@ -23,7 +23,7 @@ LAYERS = [
      "dataset · pairs · labels · raters · label_sim · labelling/", "#fff2cc"),
     ("eval", "evaluate (a run's success rate) · assess (success, simulated humanness, "
      "behaviour)", "#fce5cd"),
-    ("study", "baseline · rlhf · paper (Tables I-II, report) · layout (run dirs, DONE.json)",
+    ("study", "baseline · rlhf · paper (the study) · tables · report · layout (run dirs, DONE.json)",
      "#f4cccc"),
 ]
 
