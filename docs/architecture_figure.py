@@ -23,8 +23,8 @@ LAYERS = [
      "dataset · pairs · labels · raters · label_sim · labelling/", "#fff2cc"),
     ("eval", "evaluate (a run's success rate) · assess (success, simulated humanness, "
      "behaviour)", "#fce5cd"),
-    ("study", "baseline · rlhf · paper (the study) · tables · report · layout (run dirs, DONE.json)",
-     "#f4cccc"),
+    ("study", "baseline · rlhf · paper (the study) · tables · report · layout (run dirs, "
+     "DONE.json)", "#f4cccc"),
 ]
 
 # Data flow of one RLHF run, drawn beside the layers: (label, layer index).
