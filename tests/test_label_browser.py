@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 
 from tests.test_label_server import _start_process, make_fake_dataset
+from train import labelling as S
 from train import labels as L
-from train.labelling import server as S
 
 LAUNCH_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

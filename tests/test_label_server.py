@@ -1,4 +1,4 @@
-"""API-level tests of the labelling server (train/labelling/server.py), stdlib HTTP only.
+"""API-level tests of the labelling server (train/labelling/), stdlib HTTP only.
 
 Servers run in a thread on an ephemeral port over a tiny fake dataset (a manifest,
 pairs.json and a few small mp4s made here), except the crash test, which SIGKILLs a
@@ -31,8 +31,8 @@ import numpy as np
 import pytest
 
 from common import io
+from train import labelling as S
 from train import labels as L
-from train.labelling import server as S
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -417,7 +417,7 @@ def test_paths_outside_the_dataset_are_refused(dataset: Path, tmp_path: Path) ->
             status, body, _ = raw_get(base, path)
             assert status == 403, (path, status)
             assert b"SECRET" not in body and b"format_version" not in body
-        for path in ("/../../etc/passwd", "/static/../server.py", "/etc/passwd",
+        for path in ("/../../etc/passwd", "/static/../http.py", "/etc/passwd",
                      "//etc/passwd", "/static/app.js/../../../pairs.json", "/manifest.json"):
             status, body, _ = raw_get(base, path)
             assert status == 404, (path, status)

@@ -1,7 +1,7 @@
-"""``python -m train.labelling --dataset=...`` (or ``... export``): see server.py."""
+"""``python -m train.labelling --dataset=...`` (or ``... export``): see cli.py."""
 
 import sys
 
-from train.labelling.server import main
+from train.labelling.cli import main
 
 sys.exit(main())
