@@ -43,12 +43,12 @@ class BaselineConfig:
 
 def cpu_config() -> BaselineConfig:
     """CI-sized: about two minutes on two CPU cores, mostly XLA compilation."""
-    return BaselineConfig(sac=sac.cpu_preset(), eval_episodes=128)
+    return BaselineConfig(sac=sac.PRESETS["cpu"](), eval_episodes=128)
 
 
 def gpu_config() -> BaselineConfig:
     """One H100: real training, 1000 evaluation episodes."""
-    return BaselineConfig(sac=sac.gpu_preset(), eval_episodes=1000)
+    return BaselineConfig(sac=sac.PRESETS["gpu"](), eval_episodes=1000)
 
 
 PRESETS = {"cpu": cpu_config, "gpu": gpu_config}

@@ -43,8 +43,11 @@ from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from study import layout
 from train import run_dir as rd
 from train import sac
+from train.collect import PRESETS as COLLECT_PRESETS
 from train.collect import CollectConfig
+from train.label_sim import PRESETS as LABEL_PRESETS
 from train.label_sim import LabelSimConfig
+from train.reward import PRESETS as REWARD_PRESETS
 from train.reward import RewardTrainConfig
 
 STAGES = ("collect", "label", "reward", "sac", "eval")
@@ -97,14 +100,17 @@ class RLHFConfig:
 
 
 def cpu_config() -> RLHFConfig:
-    """Minutes on two CPU cores: a small SAC, 1000 evaluation episodes cut to 128."""
-    return RLHFConfig(sac=sac.cpu_preset(), eval_episodes=128, rated_episodes=24,
-                      collect=CollectConfig(batch_size=50))
+    """Minutes on two CPU cores: a small SAC, 1000 evaluation episodes cut to 128; each
+    stage's own CPU preset."""
+    return RLHFConfig(sac=sac.PRESETS["cpu"](), collect=COLLECT_PRESETS["cpu"](),
+                      label=LABEL_PRESETS["cpu"](), reward=REWARD_PRESETS["cpu"](),
+                      eval_episodes=128, rated_episodes=24)
 
 
 def gpu_config() -> RLHFConfig:
-    return RLHFConfig(sac=sac.gpu_preset(), collect=CollectConfig(batch_size=500),
-                      reward=RewardTrainConfig(max_epochs=500, patience=50))
+    """Each stage's own GPU preset."""
+    return RLHFConfig(sac=sac.PRESETS["gpu"](), collect=COLLECT_PRESETS["gpu"](),
+                      label=LABEL_PRESETS["gpu"](), reward=REWARD_PRESETS["gpu"]())
 
 
 PRESETS = {"cpu": cpu_config, "gpu": gpu_config}

@@ -1,0 +1,33 @@
+"""Presets are defined once and composed: a command's preset holds its stages' own."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from study import baseline, presets, rlhf
+from train import collect, label_sim, sac
+from train import reward as reward_train
+
+
+def test_every_command_has_cpu_and_gpu_presets():
+    for command, table in presets.PRESETS.items():
+        assert {"cpu", "gpu"} <= set(table), command
+
+
+def test_the_study_composes_its_stages_presets():
+    for name in ("cpu", "gpu"):
+        assert baseline.PRESETS[name]().sac == sac.PRESETS[name]()
+        r = rlhf.PRESETS[name]()
+        assert r.sac == sac.PRESETS[name]()
+        assert r.collect == collect.PRESETS[name]()
+        assert r.label == label_sim.PRESETS[name]()
+        assert r.reward == reward_train.PRESETS[name]()
+
+
+def test_the_table_shows_what_each_preset_sets():
+    t = presets.table("gpu")
+    assert t["train.sac"]["gpu"]["num_envs"] == 1024
+    assert t["study.rlhf"]["gpu"]["sac.num_envs"] == 1024
+    assert t["study.rlhf"]["gpu"]["reward.max_epochs"] == 500
+    default = sac.SACConfig()
+    assert presets.differences(dataclasses.replace(default, tau=0.5), default) == {"tau": 0.5}
