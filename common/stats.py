@@ -1,4 +1,7 @@
-"""The paper's statistics: two-proportion z-tests and two-sample t-tests.
+"""The paper's statistics (two-proportion z-tests, two-sample t-tests) and the paired
+tests its design allows: every policy is assessed on the same start states, so episode
+i of two policies is a pair (paired t and Wilcoxon signed-rank on ratings, McNemar on
+success).
 
 Kept tiny and explicit (scipy only for the distributions) so that each number in the
 report can be checked by hand against the paper's own counts (tests/test_stats.py).
@@ -119,6 +122,65 @@ def t_tests(a: Sequence[float], b: Sequence[float]) -> TTest:
         raise ValueError("t-tests: ratings must be finite numbers")
     return t_tests_from_summary(float(a.mean()), float(a.std(ddof=1)), len(a),
                                 float(b.mean()), float(b.std(ddof=1)), len(b))
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedTests:
+    """Ratings of two policies on the same episodes (a minus b)."""
+
+    n: int
+    mean_difference: float
+    paired_t: float
+    paired_p: float
+    wilcoxon_w: float  # the signed-rank statistic (sum of the smaller ranks)
+    wilcoxon_p: float  # nan when every difference is zero
+
+
+def paired_tests(a: Sequence[float], b: Sequence[float]) -> PairedTests:
+    """Paired t and Wilcoxon signed-rank tests, two-sided, on ratings of the same
+    episodes.  Zero differences are dropped by Wilcoxon (its "wilcox" convention);
+    with no difference at all the tests have nothing to test: t = 0, p = 1."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired tests need two ratings per episode, got {a.shape} and "
+                         f"{b.shape}")
+    if len(a) < 2:
+        raise ValueError(f"paired tests need at least 2 episodes, got {len(a)}")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("paired tests: ratings must be finite numbers")
+    d = a - b
+    if not d.any():
+        return PairedTests(len(d), 0.0, 0.0, 1.0, 0.0, 1.0)
+    if d.std(ddof=1) == 0:  # every difference the same, non-zero
+        t, p_t = math.copysign(math.inf, d.mean()), 0.0
+    else:
+        r = sps.ttest_rel(a, b)
+        t, p_t = float(r.statistic), float(r.pvalue)
+    w = sps.wilcoxon(a, b, zero_method="wilcox")
+    return PairedTests(len(d), float(d.mean()), t, p_t, float(w.statistic), float(w.pvalue))
+
+
+@dataclasses.dataclass(frozen=True)
+class McNemar:
+    """Success of two policies on the same episodes."""
+
+    n: int
+    only_a: int  # episodes a solved and b did not
+    only_b: int
+    p_value: float  # exact two-sided binomial test on the discordant episodes
+
+
+def mcnemar(success_a: Sequence[bool], success_b: Sequence[bool]) -> McNemar:
+    """McNemar's exact test: of the episodes where the two policies disagree, is the
+    split further from 50:50 than chance?"""
+    a, b = np.asarray(success_a, bool), np.asarray(success_b, bool)
+    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+        raise ValueError(f"McNemar needs one outcome per episode for both, got {a.shape} "
+                         f"and {b.shape}")
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    k = only_a + only_b
+    p = 1.0 if k == 0 else float(sps.binomtest(min(only_a, only_b), k, 0.5).pvalue)
+    return McNemar(len(a), only_a, only_b, p)
 
 
 def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[float, float]:

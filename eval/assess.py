@@ -94,7 +94,9 @@ class Assessor:
             "policy": str(sac_run) if sac_run else "scripted",
             "success": {"n_episodes": len(final), "successes": k,
                         "success_rate": k / len(final),
-                        "success_ci95": list(wilson_interval(k, len(final)))},
+                        "success_ci95": list(wilson_interval(k, len(final))),
+                        # episode i starts alike for every policy: for paired tests
+                        "per_episode": final.astype(int).tolist()},
             "trials": {"n": c.n_trials, "successes": int(final[:c.n_trials].sum())},
             "behaviour": summarise_measures(episode_measures(
                 ds.arrays, control_dt=float(self.env_config.control_dt))),

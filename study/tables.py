@@ -12,7 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from common.stats import PAPER, format_p, t_tests, two_proportion_z_test, wilson_interval
+from common.stats import (
+    PAPER,
+    format_p,
+    mcnemar,
+    paired_tests,
+    t_tests,
+    two_proportion_z_test,
+    wilson_interval,
+)
 
 POLICY_LABELS = {
     "baseline": "Without human feedback (SAC, hand-coded reward)",
@@ -31,7 +39,8 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     bN = _count(base)
     header = ["policy", "paper (20 trials)", f"first {b20[1]} of the {bN[1]} episodes",
               f"{bN[1]} episodes (95% CI)",
-              f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}"]
+              f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}",
+              f"McNemar vs baseline, same {bN[1]} episodes"]
     rows, stats = [], {}
     for name, res in results.items():
         t = res["trials"]
@@ -43,13 +52,21 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
                  f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
                  f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
         if name == "baseline":
-            cells += ["-", "-"]
+            cells += ["-", "-", "-"]
         else:
             z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
             zN = two_proportion_z_test(*bN, k, n)
             stats[name] = {"z20": dataclasses.asdict(z20), "zN": dataclasses.asdict(zN)}
             cells += [f"z = {z20.z:.2f}, p {_p(z20.p_value)}",
                       f"z = {zN.z:.2f}, p {_p(zN.p_value)}"]
+            mine, theirs = res["success"].get("per_episode"), base["success"].get(
+                "per_episode")
+            if mine is not None and theirs is not None and len(mine) == len(theirs):
+                m = mcnemar(mine, theirs)  # paired: episode i starts alike for both
+                stats[name]["mcnemar"] = dataclasses.asdict(m)
+                cells.append(f"{m.only_a} vs {m.only_b} episodes, p {_p(m.p_value)}")
+            else:
+                cells.append("-")
         rows.append(cells)
     return header, rows, stats
 
@@ -67,6 +84,7 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     base = results["baseline"]["humanness"]["ratings"]
     header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
               "Student t vs baseline", "Welch t vs baseline",
+              "paired t vs baseline, same episodes", "Wilcoxon signed-rank, same episodes",
               "simulated raters' score, rated episodes"]
     rows, stats = [], {}
     for name, res in results.items():
@@ -78,12 +96,19 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
         cells = [POLICY_LABELS.get(name, name), paper_cell,
                  f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
         if name == "baseline" or h["n"] < 2 or len(base) < 2:
-            cells += ["-", "-"]
+            cells += ["-", "-", "-", "-"]
         else:
             t = t_tests(h["ratings"], base)
             stats[name] = dataclasses.asdict(t)
             cells += [f"t = {t.student_t:.2f}, p {_p(t.student_p)}",
                       f"t = {t.welch_t:.2f}, p {_p(t.welch_p)}"]
+            if len(h["ratings"]) == len(base):  # episode i of each: the same start state
+                pt = paired_tests(h["ratings"], base)
+                stats[name]["paired"] = dataclasses.asdict(pt)
+                cells += [f"t = {pt.paired_t:.2f}, p {_p(pt.paired_p)}",
+                          f"W = {pt.wilcoxon_w:.0f}, p {_p(pt.wilcoxon_p)}"]
+            else:
+                cells += ["-", "-"]
         cells.append(f"{h['score_mean']:.2f}")
         rows.append(cells)
     return header, rows, stats

@@ -119,6 +119,20 @@ def _check_tables_against_results(md: str, saved: dict) -> None:
         if name != "baseline":
             st = saved["stats"]["table_two"][name]
             assert row["Student t vs baseline"].startswith(f"t = {st['student_t']:.2f}, p ")
+            # every policy is rated on the same episodes: the paired tests are there
+            pt = st["paired"]
+            assert row["paired t vs baseline, same episodes"].startswith(
+                f"t = {pt['paired_t']:.2f}, p ")
+            assert row["Wilcoxon signed-rank, same episodes"].startswith(
+                f"W = {pt['wilcoxon_w']:.0f}, p ")
+    for row in t1:
+        name = label[row["policy"]]
+        if name != "baseline":
+            m = saved["stats"]["table_one"][name]["mcnemar"]
+            n = res[name]["success"]["n_episodes"]
+            assert m["n"] == n == len(res[name]["success"]["per_episode"])
+            assert row[f"McNemar vs baseline, same {n} episodes"].startswith(
+                f"{m['only_a']} vs {m['only_b']} episodes, p ")
 
 
 def test_stages_wrote_their_outputs(study):

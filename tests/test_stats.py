@@ -84,3 +84,39 @@ def test_wilson_interval():
     lo, hi = wilson_interval(17, 20)
     assert lo == pytest.approx(0.640, abs=2e-3) and hi == pytest.approx(0.948, abs=2e-3)
     assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+
+
+def test_paired_tests_match_scipy_and_handle_no_difference():
+    import numpy as np
+    from scipy import stats as sps
+
+    from common.stats import paired_tests
+
+    rng = np.random.default_rng(0)
+    a = rng.integers(1, 6, 40).astype(float)
+    b = np.clip(a - rng.integers(0, 2, 40), 1, 5)
+    r = paired_tests(a, b)
+    assert r.paired_t == pytest.approx(sps.ttest_rel(a, b).statistic)
+    assert r.paired_p == pytest.approx(sps.ttest_rel(a, b).pvalue)
+    assert r.wilcoxon_p == pytest.approx(sps.wilcoxon(a, b).pvalue)
+    assert r.mean_difference == pytest.approx(float(np.mean(a - b))) and r.mean_difference > 0
+    same = paired_tests([3, 4, 5], [3, 4, 5])
+    assert (same.paired_t, same.paired_p, same.wilcoxon_p) == (0.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="two ratings per episode"):
+        paired_tests([1, 2, 3], [1, 2])
+    with pytest.raises(ValueError, match="finite"):
+        paired_tests([1, float("nan")], [1, 2])
+
+
+def test_mcnemar_exact_on_discordant_episodes():
+    from common.stats import mcnemar
+
+    # 10 episodes only a solved, 2 only b: binomial(2; 12, 1/2) two-sided = 0.0386
+    a = [True] * 10 + [False] * 2 + [True] * 30
+    b = [False] * 10 + [True] * 2 + [True] * 30
+    r = mcnemar(a, b)
+    assert (r.only_a, r.only_b, r.n) == (10, 2, 42)
+    assert r.p_value == pytest.approx(0.03857, abs=1e-4)
+    assert mcnemar([True, False], [True, False]).p_value == 1.0
+    with pytest.raises(ValueError, match="one outcome per episode"):
+        mcnemar([True], [True, False])
