@@ -59,6 +59,8 @@ class PaperConfig:
     render: bool = True  # frame strips and videos (needs MUJOCO_GL=egl)
     include_scripted: bool = True  # assess the scripted controller as a reference
     render_only: bool = False  # add strips/videos to a finished run, rewrite the report
+    # Ratings per policy (the paper's panel was ~24 people: Table II shows the first 24
+    # beside the whole panel, which the GPU preset makes 200 so differences can show).
     rated_episodes: int = 24
     ours_hand_weight: float = 1.0
     ours_learned_weight: float = 1.0
@@ -107,7 +109,7 @@ def gpu_config() -> PaperConfig:
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
-        collect_batch=100, ours_rounds=1,
+        collect_batch=100, ours_rounds=1, rated_episodes=200,
     )
 
 

@@ -82,7 +82,9 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
         "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
     base = results["baseline"]["humanness"]["ratings"]
+    panel = PAPER["humanness_raters"][1]  # the paper's ~24 raters
     header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
+              f"simulated raters, first {panel} (the paper's panel): mean (sd)",
               "Student t vs baseline", "Welch t vs baseline",
               "paired t vs baseline, same episodes", "Wilcoxon signed-rank, same episodes",
               "simulated raters' score, rated episodes"]
@@ -93,8 +95,10 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
         paper_cell = f"{p[0]:.2f} ({p[1]:.2f})" if p else "-"
         if name in ("rlhf_small", "rlhf_large"):
             paper_cell += " (its one RLHF policy)"
+        first = np.asarray(h["ratings"][:panel], float)
         cells = [POLICY_LABELS.get(name, name), paper_cell,
-                 f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}"]
+                 f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}",
+                 f"{first.mean():.2f} ({first.std(ddof=1):.2f})" if h["n"] > panel else "-"]
         if name == "baseline" or h["n"] < 2 or len(base) < 2:
             cells += ["-", "-", "-", "-"]
         else:
