@@ -115,3 +115,42 @@ def test_latest_per_pair_keeps_last_answer_per_labeller() -> None:
     labels = [pref(label="left"), pref(label="right"), pref(label="tie", who="sim:r01")]
     kept = latest_per_pair(labels)
     assert [(k.labeller, k.label) for k in kept] == [("sim:r00", "right"), ("sim:r01", "tie")]
+
+
+def test_a_labelling_teams_path(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """pairs.json made without simulated labels; labels checked against it, the first
+    bad one named by file and line; the trainer prints what it dropped."""
+    from common import io
+    from train import pairs as P
+    from train.dataset import load_pairs, save_dataset, synthetic_dataset
+    from train.labels import LabelFormatError, PreferenceLabel, append_records, check_against_pairs
+    from train.reward.cli import main as reward_main
+
+    ds_dir = tmp_path / "team"
+    save_dataset(synthetic_dataset(n=16, horizon=8, name="team"), ds_dir)
+    assert P.main([f"--dataset={ds_dir}", "--seed=3"]) == 0
+    pairs = load_pairs(ds_dir)
+    assert len(pairs) == 8 and not (ds_dir / "labels").exists()  # no simulated labels
+    now = io.iso_ms()
+
+    def lab(p, label="left", who="human:ann", **kw):
+        return PreferenceLabel(pair_id=p.pair_id, left=kw.get("left", p.a),
+                               right=kw.get("right", p.b), label=label, labeller=who,
+                               source="human", answered_at=now)
+
+    good = [lab(p, "left" if i % 2 else "right") for i, p in enumerate(pairs)]
+    good += [lab(pairs[0], "tie"), lab(pairs[1], "skip", who="human:bob")]
+    append_records(ds_dir / "labels" / "human_ann.jsonl", good)
+    table = {p.pair_id: (p.a, p.b) for p in pairs}
+    check_against_pairs(ds_dir / "labels", table, "pairs.json")  # all fine
+    bad = ds_dir / "labels" / "human_cy.jsonl"
+    append_records(bad, [lab(pairs[2]), lab(pairs[3], left=pairs[4].a)])
+    with pytest.raises(LabelFormatError, match=r"human_cy\.jsonl:2.*compares"):
+        check_against_pairs(ds_dir / "labels", table, "pairs.json")
+    assert reward_main([f"--dataset={ds_dir}", f"--out={tmp_path / 'rm'}"]) == 1
+    assert "human_cy.jsonl:2" in capsys.readouterr().err
+    bad.unlink()
+    assert reward_main([f"--dataset={ds_dir}", f"--out={tmp_path / 'rm'}",
+                        "--max_epochs=2", "--model.ensemble=1"]) == 0
+    out = capsys.readouterr().out
+    assert "10 records: 1 superseded by a later answer, 1 skips, 1 ties (dropped)" in out, out

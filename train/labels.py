@@ -287,6 +287,28 @@ def _label_files(path_or_dir: str | os.PathLike[str]) -> list[Path]:
     return [p]
 
 
+def check_against_pairs(path_or_dir: str | os.PathLike[str],
+                        pairs: Mapping[str, tuple[str, str]], pairs_file: str) -> None:
+    """Every preference in the files must be a pair of ``pairs`` (pair id -> its two
+    trajectories) with those trajectories; the first that is not is an error naming
+    its file and line.  Labels made against another pairing, or edited by hand, would
+    otherwise train on the wrong comparisons without a word."""
+    for f in _label_files(path_or_dir):
+        for i, line in enumerate(f.read_bytes().split(b"\n"), start=1):
+            if not line.strip():
+                continue
+            rec = record_from_json(json.loads(line.decode("utf-8")))
+            if not isinstance(rec, PreferenceLabel):
+                continue
+            if rec.pair_id not in pairs:
+                raise LabelFormatError(f"pair {rec.pair_id} is not in {pairs_file}", f, i)
+            if {rec.left, rec.right} != set(pairs[rec.pair_id]):
+                a, b = pairs[rec.pair_id]
+                raise LabelFormatError(
+                    f"pair {rec.pair_id} compares {rec.left} and {rec.right} here but {a} "
+                    f"and {b} in {pairs_file}", f, i)
+
+
 def read_records(path_or_dir: str | os.PathLike[str]) -> list[Record]:
     """All records of a file, or of every ``*.jsonl`` in a directory (sorted by name).
 

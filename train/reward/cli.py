@@ -25,12 +25,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not config.dataset:
         print("error: --dataset=datasets/NAME is required", file=sys.stderr)
         return 2
-    from train.dataset import DatasetError, load_dataset
-    from train.labels import LabelFormatError, read_labels
+    from train.dataset import DatasetError, load_dataset, load_pairs
+    from train.labels import LabelFormatError, check_against_pairs, latest_per_pair, read_labels
 
     try:
         ds = load_dataset(config.dataset)
         labels_path = config.labels or str(Path(config.dataset) / "labels")
+        if (Path(config.dataset) / "pairs.json").exists():
+            pairs = {p.pair_id: (p.a, p.b) for p in load_pairs(config.dataset)}
+            check_against_pairs(labels_path, pairs, str(Path(config.dataset) / "pairs.json"))
         labels = read_labels(labels_path)
         test = read_labels(config.test_labels) if config.test_labels else None
         out = config.out or str(Path("runs") / "reward_models" / Path(config.dataset).name)
@@ -43,6 +46,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     m = result.metrics
     print(f"saved {path}")
+    c = m.get("labels", {})
+    revised = len(labels) - len(latest_per_pair(labels))
+    print(f"  labels             {len(labels)} records: {revised} superseded by a later "
+          f"answer, {c.get('skipped', 0)} skips, {c.get('ties', 0)} ties"
+          f"{' (dropped)' if c.get('ties_dropped') else ''}; {c.get('used', 0)} used")
     for k in ("train_accuracy", "val_accuracy", "val_traj_accuracy", "test_accuracy",
               "best_epoch", "epochs_run", "train_seconds"):
         if k in m:
