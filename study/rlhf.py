@@ -2,7 +2,7 @@
 
     python -m study.rlhf --preset=cpu|gpu --run_root=runs [--n_pairs=50|500]
         [--variant=paper|finetune] [--baseline_run=runs/baseline-...]
-        [--labels=datasets/NAME/labels/human.jsonl] [--dataset=datasets/NAME]
+        [--labels=datasets/NAME/people/labels] [--dataset=datasets/NAME]
         [--rounds=2] [--stages=collect,label,reward,sac,eval] [--run_dir=runs/rlhf-...]
 
 Stages, each also runnable alone on an existing run directory (``--run_dir`` and

@@ -115,7 +115,7 @@ def _stop(proc: subprocess.Popen[str]) -> None:
 
 
 def _labels(ds: Path, who: str) -> list[L.PreferenceLabel]:
-    path = ds / "labels" / f"human_{who}.jsonl"
+    path = ds / "people" / "labels" / f"human_{who}.jsonl"
     return L.read_labels(path) if path.exists() else []
 
 
@@ -245,7 +245,7 @@ def test_ratings_page(browser: Any, tmp_path: Path) -> None:
         p.page.click("#btn-r2")
         expect(view).to_have_attribute("data-traj-id", "t00001")
         expect(p.page.locator("#progress-text")).to_have_text("2 / 3 done")
-        rs = L.read_ratings(ds / "ratings" / "human_cy.jsonl")
+        rs = L.read_ratings(ds / "people" / "ratings" / "human_cy.jsonl")
         assert [(r.traj_id, r.rating) for r in rs] == [("t00000", 4), ("t00002", 2)]
         p.close()
     finally:

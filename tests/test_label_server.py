@@ -574,11 +574,11 @@ def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path
     ds = tmp_path / "ds"
     shutil.copytree(dataset, ds)
     ids = pair_ids(ds)
-    # a simulated rater's file sits beside the people's: export must take only people
+    # the simulated raters' labels/: people's answers never go there by default
     sim = L.PreferenceLabel(pair_id=ids[0], left="t00000", right="t00001", label="left",
                             labeller="sim:r00", source="sim", answered_at=io.iso_ms())
     L.append_records(ds / "labels" / "sim_r00.jsonl", [sim])
-    with running(ds, None) as base:  # default store: the dataset itself
+    with running(ds, None) as base:  # default store: <dataset>/people
         for who in ("gina", "hal"):
             for label in ("left", "skip", "right"):
                 assert answer(base, who, label)[0] == 200
@@ -590,8 +590,8 @@ def test_export_merges_people_in_the_shared_format(dataset: Path, tmp_path: Path
     with running(ds, None, mode="ratings") as base:  # ratings: a server of their own
         rbody = {"labeller": "gina", "traj_id": "t00002", "rating": 5, "shown_at": None}
         assert call(f"{base}/api/rating", "POST", rbody)[0] == 200
-    # every file in labels/ reads as one set: people and the simulated rater together
-    assert len(L.read_labels(ds / "labels")) == 1 + 7
+    assert len(L.read_labels(ds / "labels")) == 1  # the simulated rater's alone
+    assert len(L.read_labels(ds / "people" / "labels")) == 7
     out, rout = tmp_path / "out" / "human.jsonl", tmp_path / "out" / "human_ratings.jsonl"
     assert S.main(["export", f"--dataset={ds}", f"--out={out}", f"--ratings_out={rout}"]) == 0
     got = L.read_labels(out)
@@ -649,7 +649,8 @@ def test_sigkill_loses_nothing_and_resumes(dataset: Path, tmp_path: Path) -> Non
     finally:
         proc.terminate()
         proc.wait(10)
-    on_disk = [r.to_json() for r in L.read_labels(ds / "labels" / "human_ivy.jsonl")]
+    on_disk = [r.to_json() for r in L.read_labels(
+        ds / "people" / "labels" / "human_ivy.jsonl")]
     assert on_disk == acked
 
 
@@ -784,8 +785,9 @@ def test_gold_items_find_and_drop_a_careless_labeller(dataset: Path, tmp_path: P
     L.append_records(expert, labels("human:expert", [True] * 4))
     assert S.main(["gold", f"--dataset={ds}", f"--from_labels={expert}"]) == 0
     assert Q.load_gold(ds)["pairs"] == {p.pair_id: p.a for p in pairs[:4]}
-    L.append_records(ds / "labels" / "human_good.jsonl", labels("human:good", [True] * 6))
-    L.append_records(ds / "labels" / "human_bad.jsonl", labels("human:bad", [False] * 6))
+    people = ds / "people" / "labels"
+    L.append_records(people / "human_good.jsonl", labels("human:good", [True] * 6))
+    L.append_records(people / "human_bad.jsonl", labels("human:bad", [False] * 6))
     (ds / "gold.json").write_text(json.dumps({**json.loads((ds / "gold.json").read_text()),
                                               "ratings": {"t00000": [1, 2]}}))
     out = tmp_path / "out" / "human.jsonl"
@@ -802,4 +804,4 @@ def test_gold_items_find_and_drop_a_careless_labeller(dataset: Path, tmp_path: P
     # the rule is documented and can be switched off; people's own files are untouched
     assert S.main(["export", f"--dataset={ds}", f"--out={out}", "--drop_careless=false"]) == 0
     assert {r.labeller for r in L.read_labels(out)} == {"human:good", "human:bad"}
-    assert len(L.read_labels(ds / "labels" / "human_bad.jsonl")) == 6
+    assert len(L.read_labels(people / "human_bad.jsonl")) == 6

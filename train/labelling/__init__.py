@@ -15,7 +15,8 @@ docs/LABELLING.md is the user's side; this docstring is the why of the design.
   part the standard library lacks, byte ranges for ``<video>`` seeking and looping, is
   :func:`parse_range` plus a streaming loop.
 - **Storage**: one append-only JSON-lines file per labeller,
-  ``<store>/labels/human_<id>.jsonl`` (``ratings/`` for ratings), written with
+  ``<store>/labels/human_<id>.jsonl`` (``ratings/`` for ratings; the store defaults to
+  ``<dataset>/people``, apart from the simulated raters' ``<dataset>/labels``), written with
   :func:`train.labels.append_records` (``flock`` + ``fsync``) *before* the answer is
   acknowledged. That is the simulated raters' format, so a reward model reads people,
   raters or both with ``train.labels.read_labels`` and export is only a merge. Per-labeller

@@ -17,7 +17,7 @@ from train.labelling.dataset import load_label_dataset
 from train.labelling.export import ExportError, export_labels
 from train.labelling.http import LabelHTTPServer
 from train.labelling.invites import InviteBook, InviteConfig, invite_link
-from train.labelling.store import LabelStore
+from train.labelling.store import PEOPLE_DIR, LabelStore
 
 
 def _labeller_id_or_config_error(value: str) -> None:
@@ -32,7 +32,7 @@ def make_server(config: ServerConfig) -> LabelHTTPServer:
     if config.mode not in MODES:
         raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {config.mode!r}")
     ds = load_label_dataset(config.dataset, config.mode)
-    store = LabelStore(config.store or ds.root)
+    store = LabelStore(config.store or ds.root / PEOPLE_DIR)
     app = LabelApp(ds, store, config.mode, config.verbose)
     if not net.is_loopback(config.host):
         # Reachable by others: only invited people, under the name they were given.

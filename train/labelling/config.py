@@ -13,7 +13,9 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 8765
     mode: str = "pairs"
-    store: str = ""  # where labels/ and ratings/ are written; empty: the dataset itself
+    # Where people's labels/ and ratings/ go; empty: <dataset>/people (never the
+    # simulated raters' <dataset>/labels, so the two never mix by default).
+    store: str = ""
     verbose: bool = False
     # Remote labellers (docs/LABELLING.md, "A remote crowd"): the address people open,
     # whose host name the Host and Origin checks accept; a certificate to serve HTTPS.

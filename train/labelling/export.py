@@ -12,19 +12,23 @@ from train import labels as L
 from train.labelling import quality as Q
 from train.labelling.config import ExportConfig
 from train.labelling.dataset import load_label_dataset
-from train.labelling.store import LabelStore
+from train.labelling.store import PEOPLE_DIR, LabelStore
 
 
 class ExportError(ValueError):
     """Labels that cannot be exported as they stand (wrong dataset, bad destination)."""
 
 
-def _refuse_inside(out: Path, store: LabelStore) -> None:
+def _refuse_inside(out: Path, store: LabelStore, dataset_root: Path) -> None:
+    """Not into a folder that is read as labels: the store's (each answer would count
+    twice) nor the simulated raters' (people's and simulated labels would mix)."""
     parent = out.resolve().parent
-    for folder in (store.root / "labels", store.root / "ratings"):
-        if parent == folder:
-            raise ExportError(f"--out {out} is inside {folder}, where it would be read twice "
-                              f"(once merged, once per labeller); write it elsewhere")
+    for folder in (store.root / "labels", store.root / "ratings", dataset_root / "labels",
+                   dataset_root / "ratings"):
+        if parent == folder.resolve():
+            raise ExportError(f"--out {out} is inside {folder}, which is read as labels "
+                              "(answers would count twice or mix with the simulated "
+                              "raters'); write it elsewhere")
 
 
 def _latest_ratings(ratings: Sequence[L.Rating]) -> list[L.Rating]:
@@ -47,11 +51,11 @@ def export_labels(config: ExportConfig) -> dict[str, int]:
     if not config.out and not config.ratings_out:
         raise ConfigError("give --out=FILE.jsonl (preferences) and/or --ratings_out=FILE.jsonl")
     ds = load_label_dataset(config.dataset, mode=None)
-    store = LabelStore(config.store or ds.root)
+    store = LabelStore(config.store or ds.root / PEOPLE_DIR)
     counts: dict[str, Any] = {}
     for given in (config.out, config.ratings_out):
         if given:
-            _refuse_inside(Path(given), store)
+            _refuse_inside(Path(given), store, ds.root)
     prefs: list[L.PreferenceLabel] = []
     for f in store.human_files("preference"):
         for lab in L.read_labels(f):

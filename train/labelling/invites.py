@@ -107,7 +107,7 @@ class InviteBook:
 class InviteConfig:
     """Command line of ``invite`` and ``revoke``."""
 
-    store: str = ""  # the labelling store (the dataset directory, or the server's --store)
+    store: str = ""  # the labelling store: <dataset>/people, or the server's --store
     labeller: str = ""
     admin: bool = False  # an admin sees everyone's progress (not their answers)
     url: str = "http://127.0.0.1:8765/"  # the address labellers open

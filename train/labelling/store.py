@@ -41,6 +41,9 @@ def repair_torn_tail(path: Path) -> Path | None:
     return aside
 
 
+PEOPLE_DIR = "people"  # the default store, inside the dataset
+
+
 class LabelStore:
     """Per-labeller append-only files under ``root/labels`` and ``root/ratings``.
 
