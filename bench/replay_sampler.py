@@ -82,4 +82,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from common.process import set_defaults
+
+    set_defaults()  # before any JAX computation
     main()

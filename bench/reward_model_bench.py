@@ -269,4 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from common.process import set_defaults
+
+    set_defaults()  # before any JAX computation
     sys.exit(main())

@@ -137,4 +137,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
+    from common.process import set_defaults
+
+    set_defaults()  # before any JAX computation
     main()

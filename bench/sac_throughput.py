@@ -166,4 +166,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, float]]:
 
 
 if __name__ == "__main__":
+    from common.process import set_defaults
+
+    set_defaults()  # before any JAX computation
     main()

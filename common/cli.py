@@ -185,7 +185,9 @@ def run_main(main: Callable[[], Any], prog: str,
     import sys
 
     from common.io import WriteError
+    from common.process import set_defaults
 
+    set_defaults()
     enable_compile_cache()
     try:
         status = main()

@@ -41,4 +41,7 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
+    from common.process import set_defaults
+
+    set_defaults()  # before any JAX computation
     main()

@@ -1,16 +1,19 @@
 """jaxlib 0.10 on a CPU with few cores: a rollout of a few hundred envs hung for ever
 (batched LAPACK Cholesky inside MJX's solver deadlocking XLA's intra-op pool) until
-`mjx_stretch` started turning off XLA:CPU's concurrency-optimised scheduler."""
+the entry points (common.process) started turning off XLA:CPU's concurrency-optimised
+scheduler."""
 
 import os
 import subprocess
 import sys
 
-from mjx_stretch import CPU_SCHEDULER_FLAG, cpu_lapack_workaround
+from common.process import CPU_SCHEDULER_FLAG, cpu_lapack_workaround
 
 # 256 episodes x 3 steps: hung on 2 cores with jaxlib 0.10.2 (64 did not).
 _ROLLOUT = """
-import jax, mjx_stretch
+import jax
+from common.process import set_defaults
+set_defaults()
 from mjx_stretch.env import CupPlacementEnv
 from mjx_stretch import rollout as ev
 env = CupPlacementEnv()
@@ -33,7 +36,7 @@ def test_flag_added_only_for_old_jaxlib_and_never_over_the_users() -> None:
     assert not cpu_lapack_workaround(user, "0.10.2") and user["XLA_FLAGS"].endswith("=true")
     newer: dict = {}
     assert not cpu_lapack_workaround(newer, "0.11.2") and "XLA_FLAGS" not in newer
-    if cpu_lapack_workaround({}, None):  # this jaxlib needs it: the import set it here
+    if cpu_lapack_workaround({}, None):  # this jaxlib needs it: tests/conftest.py set it
         assert CPU_SCHEDULER_FLAG in os.environ["XLA_FLAGS"]
 
 

@@ -520,6 +520,8 @@ def _cli() -> int:
 if __name__ == "__main__":
     # Run the imported module's copy, not __main__'s: a target that imports
     # train.distributed must see the process group this process joined.
+    from common.process import set_defaults
     from train import distributed as _module
 
+    set_defaults()  # before any JAX computation
     sys.exit(_module._cli())
