@@ -130,15 +130,21 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
                          "rlhf_large": PAPER["classifier_accuracy"][1000]}.get(name)
             # The raters' own agreement with their noise-free score on the same
             # held-out pairs; else the pool's expected agreement on the dataset.
-            ceiling = m.get("val_oracle_accuracy")
+            held = "heldout" if "heldout_accuracy" in m else "val"  # older models: val
+            ceiling = m.get(f"{held}_oracle_accuracy")
             agreement = sorted((mpath.parent.parent / "dataset" / "eval").glob(
                 "sim_agreement_s*.json"))
             if ceiling is None and agreement:
                 ceiling = json.loads(agreement[0].read_text()).get("agreement_ceiling")
+            acc = pct(m.get(f"{held}_accuracy"))
+            if held == "heldout":
+                lo, hi = m["heldout_accuracy_ci95"]
+                acc += f" ({lo:.1%}-{hi:.1%}), {m['heldout_n_strict']} pairs"
             acc_rows.append([
                 f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
                 f"{paper_acc:.1%}" if paper_acc else "-",
-                pct(m.get("val_accuracy")), pct(ceiling)])
+                acc if held == "heldout" else "-", pct(m.get("val_accuracy")),
+                pct(m.get("train_accuracy")), pct(ceiling)])
     stats = {"table_one": t1s, "table_two": t2s}
     vers = vers or versions()
     io.write_json(root / layout.RESULTS_FILE, {"results": results, "stats": stats,
@@ -162,8 +168,10 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
         ("h2", "Table II: humanness (1-5)"),
         ("table", (t2h, t2r)),
         ("h2", "Preference classifier: held-out accuracy"),
-        ("table", (["model", "pairs", "paper", "held-out accuracy",
-                    "raters' own agreement ceiling"], acc_rows)),
+        ("table", (["model", "pairs", "paper",
+                    "held-out accuracy (95% CI): pairs no member was fit or stopped on",
+                    "out-of-fold (validation)", "training", "raters' own agreement ceiling"],
+                   acc_rows)),
         ("h2", "How each policy moved the cup"),
         ("table", (tbh, tbr)),
         ("h2", "Figures"),

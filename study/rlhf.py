@@ -212,9 +212,11 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
                                 all_labels, cfg.reward, hand_stats=stats,
                                 oracle_scores=np.concatenate(oracle), log=_log)
     save_reward_model(out, result)
-    layout.mark_done(out, val_accuracy=result.metrics.get("val_accuracy"))
     m = result.metrics
-    _log(f"reward: val accuracy {m.get('val_accuracy', float('nan')):.3f} -> {out}")
+    layout.mark_done(out, heldout_accuracy=m.get("heldout_accuracy"),
+                     val_accuracy=m.get("val_accuracy"))
+    _log(f"reward: held-out accuracy {m.get('heldout_accuracy', float('nan')):.3f} "
+         f"(out-of-fold {m.get('val_accuracy', float('nan')):.3f}) -> {out}")
     return out
 
 

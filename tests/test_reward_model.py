@@ -121,9 +121,16 @@ def test_cross_validated_ensemble_members_normalised_separately(data) -> None:
     result = fit(data, mode="bradley_terry", max_epochs=20,
                  model=dataclasses.replace(SMALL["model"], ensemble=3))
     m = result.metrics
-    # Three folds: every strict label is held out by exactly one member.
+    # Three folds: every strict label not set aside is held out by exactly one member;
+    # the ones set aside (heldout_fraction) no member saw, and they give the interval.
     assert m["cv_folds"] == 3 and len(m["val_member_accuracy"]) == 3
-    assert m["val_n_strict"] == m["labels"]["strict"]
+    assert m["val_n_strict"] + m["heldout_n_strict"] == m["labels"]["strict"]
+    assert 0.15 < m["heldout_n_strict"] / m["labels"]["strict"] < 0.25
+    lo, hi = m["heldout_accuracy_ci95"]
+    assert lo <= m["heldout_accuracy"] <= hi and hi - lo < 0.5
+    off = fit(data, mode="bradley_terry", max_epochs=2, heldout_fraction=0.0,
+              model=dataclasses.replace(SMALL["model"], ensemble=3)).metrics
+    assert "heldout_accuracy" not in off and off["val_n_strict"] == off["labels"]["strict"]
     p = result.params
     assert p.norm.score_mean.shape == (3,) and p.norm.score_std.shape == (3,)
     assert all(x.shape[0] == 3 for x in jax.tree.leaves(p.mlp))

@@ -51,6 +51,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"  labels             {len(labels)} records: {revised} superseded by a later "
           f"answer, {c.get('skipped', 0)} skips, {c.get('ties', 0)} ties"
           f"{' (dropped)' if c.get('ties_dropped') else ''}; {c.get('used', 0)} used")
+    if "heldout_accuracy" in m:  # the honest one: pairs no member was fit or stopped on
+        lo, hi = m["heldout_accuracy_ci95"]
+        print(f"  held-out accuracy  {m['heldout_accuracy']:.4f} (95% CI {lo:.3f}-{hi:.3f}) on "
+              f"{m['heldout_n_strict']} pairs no member was fit or early-stopped on")
+    else:
+        print("  held-out accuracy  none (too few pairs to hold any out; validation below is "
+              "optimistic)")
     for k in ("train_accuracy", "val_accuracy", "val_traj_accuracy", "test_accuracy",
               "best_epoch", "epochs_run", "train_seconds"):
         if k in m:

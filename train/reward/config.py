@@ -26,6 +26,9 @@ class RewardTrainConfig:
     include_ties: bool = False
     model: RewardModelConfig = dataclasses.field(default_factory=RewardModelConfig)
     bootstrap: bool = False  # resample each member's training pairs (Christiano et al.)
+    # Pairs set aside before anything is fit: no member trains or early-stops on them,
+    # so their accuracy (with its interval) is the one reported; 0 turns it off.
+    heldout_fraction: float = 0.2
     val_fraction: float = 0.2  # used by one shared split (ensemble 1 or cross_validate=false)
     cross_validate: bool = True  # ensemble > 1: member m validates on fold m of `ensemble`
     min_pairs: int = 4  # fewer strict pairs than this cannot be split meaningfully
@@ -40,6 +43,9 @@ class RewardTrainConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"--mode must be one of {MODES}, got {self.mode!r}")
+        if not 0.0 <= self.heldout_fraction < 1.0:
+            raise ConfigError(f"--heldout_fraction must be in [0, 1), got "
+                              f"{self.heldout_fraction}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"--val_fraction must be in (0, 1), got {self.val_fraction}")
         for name in ("batch_size", "max_epochs", "patience", "min_pairs"):

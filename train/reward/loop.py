@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from common.stats import wilson_interval
 from models.reward_model import (
     LOSSES,
     LearnedReward,
@@ -30,7 +31,7 @@ from models.reward_model import (
 )
 from train.labels import PreferenceLabel
 from train.reward.config import RewardTrainConfig
-from train.reward.data import PairTable, _check_arrays, member_masks, pair_table
+from train.reward.data import PairTable, _check_arrays, member_masks, pair_table, split_pairs
 from train.reward.metrics import (
     _trajectory_moments,
     member_evaluation,
@@ -183,6 +184,16 @@ def train_reward_model(
         table = table.take(np.flatnonzero(keep))
         obs = np.where(finite[:, None, None], obs, 0.0)
         actions = np.where(finite[:, None, None], actions, 0.0)
+    heldout: PairTable | None = None
+    if config.heldout_fraction > 0:
+        n_strict = len({p for p, s in zip(table.pair_ids, table.strict, strict=True) if s})
+        if n_strict >= 2 * max(config.min_pairs, 2):  # enough to hold out and still fit
+            keep_rows, held_rows = split_pairs(table, config.heldout_fraction,
+                                               config.seed + 7919, config.min_pairs)
+            heldout, table = table.take(held_rows), table.take(keep_rows)
+        else:
+            say(f"only {n_strict} strict pairs: none held out, so the accuracy reported is "
+                "out-of-fold (optimistic: members early-stop on it); label more pairs")
     train_w, val_w = member_masks(table, config, cfg.ensemble)
     cv = config.folds >= 2
     train_rows = np.flatnonzero((train_w > 0).any(axis=0))  # rows some member trains on
@@ -282,6 +293,8 @@ def train_reward_model(
     if test_table is not None:
         splits.append(("test", test_table, np.arange(len(test_table))))
         metrics["test_labels"] = dict(test_table.counts)
+    if heldout is not None:
+        splits.append(("heldout", heldout, np.arange(len(heldout))))
     for name, tab, rows in splits:
         for k_, v in pair_metrics(cfg, config.mode, norm, logits, tab, rows, horizon).items():
             metrics[f"{name}_{k_}"] = v
@@ -292,6 +305,10 @@ def train_reward_model(
         for name, tab, rows in splits + ([("val", table, val_rows)] if cv else []):
             metrics[f"{name}_oracle_accuracy"] = oracle_accuracy(
                 tab, rows, np.asarray(oracle_scores, np.float64))
+    if heldout is not None and "heldout_accuracy" in metrics:
+        k_held = int(round(metrics["heldout_accuracy"] * metrics["heldout_n_strict"]))
+        metrics["heldout_accuracy_ci95"] = list(wilson_interval(
+            k_held, metrics["heldout_n_strict"]))
     metrics["train_seconds"] = time.perf_counter() - t_start
     metrics["loop_seconds"] = time.perf_counter() - t_loop
     # The first epoch includes compiling the epoch and evaluation programs.
