@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import io
+
 
 def _run(cache: Path, run_root: Path, preset: str, args: list[str]) -> dict:
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
@@ -60,8 +62,8 @@ def main(argv: list[str]) -> None:
         print(f"| {name} | {r['compile_s']:.1f} | {r['first_eval_s']:.1f} | "
               f"{r['process_s']:.1f} | {r['cache_mb']:.0f} |")
     if "out" in opts:
-        Path(opts["out"]).write_text(json.dumps({"device": device, "preset": preset,
-                                                 "args": args, "runs": rows}, indent=2))
+        io.write_json(opts["out"], {"device": device, "preset": preset, "args": args,
+                                    "runs": rows})
 
 
 if __name__ == "__main__":

@@ -13,13 +13,13 @@ controller's success rate over N randomised episodes.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import jax
 import numpy as np
 
+from common import io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
 
@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"(95% CI {s['ci95'][0]:.1%}-{s['ci95'][1]:.1%}), "
               f"mean {s['mean_steps_to_success']:.1f} steps to success")
     if out_path:
-        with open(out_path, "w") as f:
-            json.dump(result, f, indent=2)
+        io.write_json(out_path, result)
     return result
 
 

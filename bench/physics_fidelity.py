@@ -20,7 +20,6 @@ Tables:
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from common import io
 from mjx_stretch import fidelity as F
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
@@ -163,8 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
                "after touch", results["push"])
     print(f"\n{time.perf_counter() - t0:.0f} s")
     if out_path:
-        with open(out_path, "w") as f:
-            json.dump(results, f, indent=1)
+        io.write_json(out_path, results, indent=1)
     return results
 
 

@@ -23,16 +23,15 @@ reach) together with the pool's expected ceiling.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
+from common import io
 from common.cli import ConfigError, parse_config
 from models.reward_model import RewardModelConfig
 from train.reward import (
@@ -263,8 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 1
     if cfg.out:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.out).write_text(json.dumps(out, indent=2, default=str) + "\n")
+        io.write_json(cfg.out, out)
     return 0
 
 

@@ -21,7 +21,6 @@ our step (replay, normalizer, metrics) ``t(1) - t(acting) - one update``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -34,7 +33,7 @@ from brax.training import acting
 from brax.training.agents.sac import networks as sac_networks
 
 from bench import sac_throughput
-from common import cli
+from common import cli, io
 from train import sac
 
 
@@ -130,9 +129,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
               f"at {u} updates acting is {t_act / tu:.0%} of a step", flush=True)
         rows.append({"per_update_ms": per_update * 1e3, "rest_ms": rest * 1e3})
     if bench.out:
-        with open(bench.out, "w") as f:
-            json.dump({"device": dev[0].device_kind, "config": dataclasses.asdict(cfg),
-                       "rows": rows}, f, indent=1, default=str)
+        io.write_json(bench.out, {"device": dev[0].device_kind, "config": cfg, "rows": rows},
+                      indent=1)
     return rows
 
 
