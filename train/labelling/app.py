@@ -46,7 +46,7 @@ def _check_fields(body: Mapping[str, Any], required: Sequence[str],
                              f"{', '.join([*required, *optional])})")
 
 
-def check_text(value: Any, depth: int = 0) -> None:
+def check_text(value: Any) -> None:
     """Every string in a body must be valid Unicode text: a lone surrogate (``"\\ud800"``
     is valid JSON) cannot be written to a UTF-8 label file."""
     if isinstance(value, str):
@@ -57,11 +57,11 @@ def check_text(value: Any, depth: int = 0) -> None:
                                  "(a lone surrogate)") from None
     elif isinstance(value, dict):
         for k, v in value.items():
-            check_text(k, depth + 1)
-            check_text(v, depth + 1)
+            check_text(k)
+            check_text(v)
     elif isinstance(value, list):
         for v in value:
-            check_text(v, depth + 1)
+            check_text(v)
 
 
 def _labeller_id(value: Any) -> str:
@@ -195,13 +195,18 @@ class LabelApp:
             return None
         return shown if io.parse_time(shown) <= answered else None
 
+    def _answer_fields(self, body: Mapping[str, Any], mode: str,
+                       fields: Sequence[str]) -> str:
+        """What every answer is checked for first (its fields, this server's mode, the
+        echoed ``shown_at``); returns the labeller id."""
+        _check_fields(body, ("labeller", *fields, "shown_at"), ("revise", "shown_sig"))
+        self._mode(mode)
+        _check_shown_at(body["shown_at"])
+        return _labeller_id(body["labeller"])
+
     def answer_pair(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one preference; 409 if already answered."""
-        _check_fields(body, ("labeller", "pair_id", "left", "right", "label", "shown_at"),
-                      ("revise", "shown_sig"))
-        self._mode("pairs")
-        _check_shown_at(body["shown_at"])
-        lid = _labeller_id(body["labeller"])
+        lid = self._answer_fields(body, "pairs", ("pair_id", "left", "right", "label"))
         labeller = f"human:{lid}"
         pair_id = body["pair_id"]
         if not isinstance(pair_id, str):
@@ -244,11 +249,7 @@ class LabelApp:
 
     def answer_rating(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and durably record one 1-5 humanness rating; 409 if already rated."""
-        _check_fields(body, ("labeller", "traj_id", "rating", "shown_at"),
-                      ("revise", "shown_sig"))
-        self._mode("ratings")
-        _check_shown_at(body["shown_at"])
-        lid = _labeller_id(body["labeller"])
+        lid = self._answer_fields(body, "ratings", ("traj_id", "rating"))
         labeller = f"human:{lid}"
         traj_id = body["traj_id"]
         if not isinstance(traj_id, str):
