@@ -12,6 +12,7 @@ for that labeller only (they read and revise their own answers, nobody else's).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import hmac
@@ -72,14 +73,14 @@ class InviteBook:
     def create(self, labeller: str, admin: bool = False) -> str:
         """A new token for ``labeller`` (replacing any earlier one); returned once."""
         token = secrets.token_urlsafe(24)
-        data = json.loads(json.dumps(self._load()))
+        data = copy.deepcopy(self._load())
         data["invites"][labeller] = {"sha256": _digest(token), "admin": bool(admin),
                                      "created_at": io.iso_ms(), "revoked_at": None}
         io.write_json(self.path, data)
         return token
 
     def revoke(self, labeller: str) -> None:
-        data = json.loads(json.dumps(self._load()))
+        data = copy.deepcopy(self._load())
         entry = data["invites"].get(labeller)
         if entry is None:
             raise ConfigError(f"no invite for {labeller!r} in {self.path}")
