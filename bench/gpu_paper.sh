@@ -3,7 +3,7 @@
 # wall-clock cap (PAPER_S seconds). What comes back in $OUT:
 #   paper_gpu.tgz     the run directory less checkpoints, datasets' trajectory arrays
 #                     and videos: enough for the report;
-#   state_<run>.tgz   each finished run's latest checkpoint, so a later call on a fresh
+#   state.tgz         every finished run's latest checkpoint, so a later call on a fresh
 #                     machine can go on (ours fine-tunes the baseline's).
 # A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
 # carry it, and call again: the run root is rebuilt from them and what is left is
@@ -35,8 +35,10 @@ timeout ${PAPER_S:-540} python -m study.paper --preset=gpu --run_root=/tmp/runs 
 echo "paper wall: $(( $(date +%s) - start )) s"
 cd /tmp/runs || exit 1
 tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos paper
+# One archive for every finished run's state: $OUT brings back at most 8 files.
+runs=""
 for run in paper/baseline paper/*/sac paper/*/round*/sac; do
-  [ -d "$run/checkpoints" ] || continue
-  tar czf "$OUT/state_$(echo "$run" | tr / _).tgz" "$run/checkpoints" "$run/config.json"
+  [ -d "$run/checkpoints" ] && runs="$runs $run/checkpoints $run/config.json"
 done
+[ -n "$runs" ] && tar czf "$OUT/state.tgz" $runs
 ls -la $OUT
