@@ -27,6 +27,7 @@ from mjx_stretch.rewards import (
     RewardContext,
     RewardFn,
     cup_base,
+    dummy_context,
 )
 
 ASSET = "stretch_cup.xml"
@@ -60,6 +61,31 @@ ACTION_NAMES = ("right_wheel", "left_wheel", "lift", "arm", "wrist_yaw", "grippe
 JOINTS = ("base_x", "base_y", "base_yaw", "lift", "arm", "wrist_yaw", "finger_l", "finger_r")
 ACTUATORS = ("base_x", "base_y", "base_yaw", "lift", "arm", "wrist_yaw", "gripper")
 PADS = (("pad_l_top", "pad_l_low"), ("pad_r_top", "pad_r_low"))
+
+# The episode's memory, kept in ``Data.userdata`` so brax's auto-reset restores it with
+# the physics: name -> (start, size).  "command" is the commanded speed of each action
+# channel; the rest is what `RewardContext` reports beyond the current step.
+_A = len(ACTION_NAMES)
+USERDATA: dict[str, tuple[int, int]] = {
+    "command": (0, _A),
+    "prev_action": (_A, _A),
+    "start_cup_pos": (2 * _A, 3),
+    "start_gripper_pos": (2 * _A + 3, 3),
+    "gripper_hist": (2 * _A + 6, 6),  # gripper at steps t-2 and t-1
+}
+USERDATA_SIZE = sum(n for _, n in USERDATA.values())
+
+
+def _ud(userdata: jax.Array, name: str) -> jax.Array:
+    start, n = USERDATA[name]
+    return userdata[start:start + n]
+
+
+def _set_ud(userdata: jax.Array, **values: jax.Array) -> jax.Array:
+    for name, v in values.items():
+        start, n = USERDATA[name]
+        userdata = userdata.at[start:start + n].set(jp.ravel(v))
+    return userdata
 
 
 def _check_range(name: str, lo_hi: tuple[float, float]) -> None:
@@ -204,9 +230,9 @@ class CupPlacementEnv(Env):
         self._reward_params = (self.reward_fn.init_params() if reward_params is None
                                else reward_params)
         m = self.mj_model
-        if m.nuserdata < len(ACTION_NAMES):
+        if m.nuserdata != USERDATA_SIZE:
             raise ValueError(f"{ASSET} must declare <size nuserdata="
-                             f"\"{len(ACTION_NAMES)}\"/> for the commanded speeds")
+                             f"\"{USERDATA_SIZE}\"/> for the episode's memory (env.USERDATA)")
         # Indices by name (MuJoCo Playground style): nothing below assumes a layout.
         self._qadr = {j: int(m.jnt_qposadr[m.joint(j).id]) for j in JOINTS}
         self._vadr = {j: int(m.jnt_dofadr[m.joint(j).id]) for j in JOINTS}
@@ -305,6 +331,10 @@ class CupPlacementEnv(Env):
             mocap_pos=jp.array([[goal_xy[0], goal_xy[1], 0.0]]),
         )
         data = mjx.forward(self.mjx_model, data)
+        grip0 = data.site_xpos[self._grasp_site]
+        data = data.replace(userdata=_set_ud(
+            data.userdata, start_cup_pos=data.xpos[self._cup_body], start_gripper_pos=grip0,
+            gripper_hist=jp.stack([grip0, grip0])))
         obs = self._observation(data)
         feats = self._physics_features(data)
         metrics = self._metrics(
@@ -333,17 +363,31 @@ class CupPlacementEnv(Env):
             ctrl = start + (end - start) * ((i + 1) / n)
             return mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
 
-        data = jax.lax.fori_loop(0, n, substep, prev.replace(userdata=command))
+        data = jax.lax.fori_loop(0, n, substep,
+                                 prev.replace(userdata=_set_ud(prev.userdata, command=command)))
+        grip_before = prev.site_xpos[self._grasp_site]
+        hist = _ud(prev.userdata, "gripper_hist").reshape(2, 3)
+        data = data.replace(userdata=_set_ud(
+            data.userdata, prev_action=action, gripper_hist=jp.stack([hist[1], grip_before])))
 
         unstable = self._is_unstable(data) | invalid
         # Keep the last finite state: no NaN ever reaches an observation or a learner.
         data = jax.tree.map(lambda new, old: jp.where(unstable, old, new), data, prev)
         obs = self._observation(data)
         feats = self._physics_features(data)
+        ud = prev.userdata
         ctx = RewardContext(
             obs=state.obs, action=action, next_obs=obs, gripper_pos=feats["gripper_pos"],
             cup_pos=feats["cup_pos"], goal_pos=feats["goal_pos"], cup_up=feats["cup_up"],
-            grasped=feats["grasped"], success=feats["success"])
+            grasped=feats["grasped"], success=feats["success"],
+            prev_action=_ud(ud, "prev_action"),
+            step=jp.round(prev.time / cfg.control_dt).astype(jp.float32),
+            horizon=jp.float32(cfg.episode_length),
+            start_cup_pos=_ud(ud, "start_cup_pos"),
+            start_gripper_pos=_ud(ud, "start_gripper_pos"),
+            cup_pos_before=prev.xpos[self._cup_body],
+            cup_up_before=prev.xmat[self._cup_body][:, 2],
+            gripper_hist=jp.concatenate([hist, grip_before[None]]))
         reward, terms = self.reward_fn(self._reward_params, ctx)
         reward = jp.where(unstable, 0.0, jp.nan_to_num(reward, nan=0.0, posinf=0.0,
                                                        neginf=0.0))
@@ -384,7 +428,7 @@ class CupPlacementEnv(Env):
         cfg = self.config
         want = action * jp.array(cfg.max_speeds, jp.float32)
         step = jp.array(cfg.max_accels, jp.float32) * cfg.control_dt
-        prev = data.userdata[:len(ACTION_NAMES)]
+        prev = _ud(data.userdata, "command")
         return jp.clip(want, prev - step, prev + step)
 
     def _next_targets(self, data: mjx.Data, command: jax.Array) -> jax.Array:
@@ -464,7 +508,7 @@ class CupPlacementEnv(Env):
         goal = data.mocap_pos[0]
         finger = 0.5 * (j["finger_l"] + j["finger_r"])
         duration = self.config.episode_length * self.config.control_dt
-        command = data.userdata[:len(ACTION_NAMES)] / jp.array(self.config.max_speeds)
+        command = _ud(data.userdata, "command") / jp.array(self.config.max_speeds)
         fields = {
             "base_xy": jp.stack([j["base_x"], j["base_y"]]),
             "base_yaw_cos_sin": jp.stack([jp.cos(j["base_yaw"]), jp.sin(j["base_yaw"])]),
@@ -489,8 +533,7 @@ class CupPlacementEnv(Env):
         return jp.clip(jp.nan_to_num(obs), -100.0, 100.0)
 
     def _reward_term_names(self) -> tuple[str, ...]:
-        dummy = RewardContext(*(jp.zeros(s) for s in (
-            (OBS_SIZE,), (6,), (OBS_SIZE,), (3,), (3,), (3,), (3,), (), ())))
+        dummy = dummy_context(OBS_SIZE, self.action_size)
         _, terms = jax.eval_shape(lambda: self.reward_fn(self._reward_params, dummy))
         return tuple(terms)
 

@@ -9,6 +9,7 @@ learned model, or the switch from hand-coded to learned) without tracing again.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any, NamedTuple, Protocol
 
 import jax
@@ -18,17 +19,88 @@ PyTree = Any
 
 
 class RewardContext(NamedTuple):
-    """What one control step did, as a reward function sees it (unbatched)."""
+    """What one control step did, as a reward function sees it (unbatched).
+
+    Besides the step itself it carries the episode's memory that per-step forms of
+    trajectory-level judgements need: the previous action (action-rate and jerk costs),
+    the step's index and the horizon (progress, "how it ends"), the episode's start
+    (distances normalised by where the cup began) and the gripper's last positions
+    (jerk).  `context_from_arrays` builds the same fields from a stored trajectory, so
+    a reward trained offline and evaluated in the env step sees identical inputs.
+    """
 
     obs: jax.Array  # observation before the action
     action: jax.Array  # the action taken, clipped to [-1, 1]
     next_obs: jax.Array  # observation after the step
     gripper_pos: jax.Array  # point between the fingertips, after the step
-    cup_pos: jax.Array  # cup centre
+    cup_pos: jax.Array  # cup centre, after the step
     goal_pos: jax.Array  # goal marker centre (on the floor)
-    cup_up: jax.Array  # cup's z axis in world coordinates
-    grasped: jax.Array  # 0/1: both fingers touch the cup
+    cup_up: jax.Array  # cup's z axis in world coordinates, after the step
+    grasped: jax.Array  # 0/1: both fingers touch the cup, after the step
     success: jax.Array  # 0/1: the paper's success test after the step
+    prev_action: jax.Array  # the previous step's action; zeros on an episode's first
+    step: jax.Array  # index of this step in its episode, 0-based (float)
+    horizon: jax.Array  # steps in an episode (float); step == horizon - 1 is the last
+    start_cup_pos: jax.Array  # cup centre at reset
+    start_gripper_pos: jax.Array  # gripper at reset
+    cup_pos_before: jax.Array  # cup centre before the step
+    cup_up_before: jax.Array  # cup's z axis before the step
+    gripper_hist: jax.Array  # [3, 3] gripper at steps t-2, t-1, t (before the action);
+    #                          the reset position stands in before the episode began
+
+
+def context_shapes(obs_size: int, action_size: int) -> dict[str, tuple[int, ...]]:
+    """Shapes of one step's `RewardContext` fields (what a dummy context needs)."""
+    v3 = (3,)
+    return {"obs": (obs_size,), "action": (action_size,), "next_obs": (obs_size,),
+            "gripper_pos": v3, "cup_pos": v3, "goal_pos": v3, "cup_up": v3,
+            "grasped": (), "success": (), "prev_action": (action_size,), "step": (),
+            "horizon": (), "start_cup_pos": v3, "start_gripper_pos": v3,
+            "cup_pos_before": v3, "cup_up_before": v3, "gripper_hist": (3, 3)}
+
+
+def dummy_context(obs_size: int, action_size: int) -> RewardContext:
+    """A context of zeros (for tracing a reward's output structure)."""
+    return RewardContext(**{k: jp.zeros(s) for k, s in context_shapes(
+        obs_size, action_size).items()})
+
+
+def context_from_arrays(arrays: Mapping[str, Any]) -> RewardContext:
+    """Every step's `RewardContext` of stored trajectories, time axis before the field's.
+
+    ``arrays`` in the dataset layout (train/dataset.py): ``obs``, ``cup_pos``,
+    ``cup_up``, ``gripper_pos`` ``[..., T+1, .]`` (index 0 the reset state),
+    ``grasped [..., T+1]``, ``actions [..., T, A]``, ``success [..., T]``,
+    ``goal_pos [..., 3]``.  Returns fields of shape ``[..., T, ...]``: step ``t`` is
+    what the env's step ``t`` passed to its reward, so rewards computed from a dataset
+    equal those the env paid.
+    """
+    a = {k: jp.asarray(v, jp.float32) for k, v in arrays.items()
+         if k in ("obs", "actions", "cup_pos", "cup_up", "gripper_pos", "goal_pos",
+                  "grasped", "success")}
+    actions = jp.clip(jp.nan_to_num(a["actions"]), -1.0, 1.0)
+    t = actions.shape[-2]
+    lead = actions.shape[:-2]
+    grip = a["gripper_pos"]
+    first = lambda x: x[..., :1, :]  # noqa: E731
+    # Gripper at t-2 and t-1 for every step t, the reset position before the start.
+    padded = jp.concatenate([first(grip), first(grip), grip], axis=-2)     # [..., T+3, 3]
+    hist = jp.stack([padded[..., 0:t, :], padded[..., 1:t + 1, :], padded[..., 2:t + 2, :]],
+                    axis=-2)                                               # [..., T, 3, 3]
+    tile = lambda x: jp.broadcast_to(x[..., None, :], (*lead, t, x.shape[-1]))  # noqa: E731
+    return RewardContext(
+        obs=a["obs"][..., :-1, :], action=actions, next_obs=a["obs"][..., 1:, :],
+        gripper_pos=grip[..., 1:, :], cup_pos=a["cup_pos"][..., 1:, :],
+        goal_pos=tile(a["goal_pos"]), cup_up=a["cup_up"][..., 1:, :],
+        grasped=a["grasped"][..., 1:], success=a["success"],
+        prev_action=jp.concatenate([jp.zeros_like(actions[..., :1, :]),
+                                    actions[..., :-1, :]], axis=-2),
+        step=jp.broadcast_to(jp.arange(t, dtype=jp.float32), (*lead, t)),
+        horizon=jp.full((*lead, t), float(t), jp.float32),
+        start_cup_pos=tile(a["cup_pos"][..., 0, :]),
+        start_gripper_pos=tile(grip[..., 0, :]),
+        cup_pos_before=a["cup_pos"][..., :-1, :], cup_up_before=a["cup_up"][..., :-1, :],
+        gripper_hist=hist)
 
 
 class RewardFn(Protocol):

@@ -11,7 +11,13 @@ from mujoco import mjx
 
 from common.cli import ConfigError, override
 from mjx_stretch.env import OBS_FIELDS, OBS_SIZE, CupPlacementEnv, EnvConfig
-from mjx_stretch.rewards import HandCodedReward, HandCodedRewardConfig, RewardContext
+from mjx_stretch.rewards import (
+    HandCodedReward,
+    HandCodedRewardConfig,
+    RewardContext,
+    context_from_arrays,
+    dummy_context,
+)
 from mjx_stretch.rollout import make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
 
@@ -105,12 +111,49 @@ def test_success_definition(success_of_cup_pose):
 
 
 def _ctx(**kw) -> RewardContext:
-    base = dict(obs=jp.zeros(OBS_SIZE), action=jp.zeros(6), next_obs=jp.zeros(OBS_SIZE),
-                gripper_pos=jp.zeros(3), cup_pos=jp.array([0.0, 0.0, 0.05]),
-                goal_pos=jp.zeros(3), cup_up=jp.array([0.0, 0.0, 1.0]),
-                grasped=jp.float32(0), success=jp.float32(0))
+    base = dummy_context(OBS_SIZE, 6)._asdict()
+    base.update(cup_pos=jp.array([0.0, 0.0, 0.05]), cup_up=jp.array([0.0, 0.0, 1.0]),
+                horizon=jp.float32(100))
     base.update(kw)
     return RewardContext(**base)
+
+
+class _EchoContext:
+    """A reward that reports every non-observation context field as terms."""
+
+    FIELDS = tuple(f for f in RewardContext._fields if f not in ("obs", "next_obs"))
+
+    def init_params(self):
+        return {}
+
+    def __call__(self, params, ctx):
+        terms = {}
+        for f in self.FIELDS:
+            for i, v in enumerate(jp.ravel(getattr(ctx, f))):
+                terms[f"{f}{i}"] = v
+        return jp.zeros(()), terms
+
+
+def test_context_from_arrays_matches_what_the_env_step_passed():
+    """The context the env builds each step (its memory in userdata included) is the one
+    `context_from_arrays` rebuilds from the stored trajectory, step for step."""
+    env = CupPlacementEnv(EnvConfig(episode_length=12), reward_fn=_EchoContext())
+    ctl = ScriptedController(env)
+    tr = jax.tree.map(np.asarray, make_rollout_fn(
+        env, lambda s, k: jp.clip(ctl.act(s) + 0.3 * jax.random.normal(k, (6,)), -1, 1),
+        3)(jax.random.PRNGKey(3)))
+    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
+    arrays = dict(obs=tr["obs"], actions=tr["actions"], cup_pos=f["cup_pos"],
+                  cup_up=f["cup_up"], gripper_pos=f["gripper_pos"], grasped=f["grasped"],
+                  success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    ctx = context_from_arrays(arrays)
+    for name in _EchoContext.FIELDS:
+        want = np.asarray(getattr(ctx, name)).reshape(3, 12, -1)
+        got = np.stack([tr[f"metrics/reward/{name}{i}"] for i in range(want.shape[-1])], -1)
+        np.testing.assert_allclose(got, want, atol=1e-5, err_msg=name)
+    assert np.asarray(ctx.step)[0, -1] == 11 and np.asarray(ctx.horizon)[0, 0] == 12
+    assert np.all(np.asarray(ctx.prev_action)[:, 0] == 0)
+    np.testing.assert_allclose(np.asarray(ctx.prev_action)[:, 1:], tr["actions"][:, :-1])
 
 
 def test_each_reward_term():

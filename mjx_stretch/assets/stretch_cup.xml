@@ -172,7 +172,7 @@
 
   <!-- The env's commanded joint speeds (one per action channel), carried in the
        physics state so that an auto-reset restores them with the rest. -->
-  <size nuserdata="6"/>
+  <size nuserdata="24"/>
 
   <!-- Position servos on every joint; the env moves their targets at bounded speeds
        and accelerations (the RE1's motion limits). -->
