@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> dict:
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"{config.n_substeps} substeps of {config.physics_dt * 1e3:.0f} ms per control step")
-    rows = []
+    rows: list[dict] = []
+    result = {"device": device.device_kind, "backend": jax.default_backend(), "rows": rows}
     print("| reward | batch | compile s | control steps/s | physics steps/s |")
     print("|---|---|---|---|---|")
     for reward in rewards:
@@ -111,6 +112,8 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"| {reward} | {b:,} | {row['compile_s']:.1f} | "
                   f"{row['control_steps_per_s']:,.0f} | {row['physics_steps_per_s']:,.0f} |",
                   flush=True)
+            if out_path:  # row by row: a run stopped at its time limit keeps its rows
+                io.write_json(out_path, result)
     if len(rewards) > 1:
         base = {r["batch"]: r["control_steps_per_s"] for r in rows if r["reward"] == rewards[0]}
         for r in rows:
@@ -118,7 +121,6 @@ def main(argv: list[str] | None = None) -> dict:
                 slow = base[r["batch"]] / r["control_steps_per_s"] - 1
                 print(f"{r['reward']} vs {rewards[0]} at batch {r['batch']:,}: "
                       f"{slow:+.1%} time per step")
-    result = {"device": device.device_kind, "backend": jax.default_backend(), "rows": rows}
     if scripted_n:
         result["scripted"] = scripted_success(config, scripted_n)
         s = result["scripted"]
