@@ -95,6 +95,10 @@ class PersonaBenchConfig:
     feature_margin: float = 0.03    # within this of the best single feature
     ceiling_fraction: float = 0.95  # at least this fraction of the noise-free ceiling
     labels_dir: str = ""            # default <dataset>/personas
+    # The trainer scores every trajectory it is given each epoch; unlabelled ones only
+    # move the input statistics, so by default it gets the labelled and held-out ones
+    # (true: every trajectory of the dataset, as `python -m train.reward` passes).
+    all_trajectories: bool = False
     out: str = ""                   # JSON results (common.io.write_json); "" = none
 
     def __post_init__(self) -> None:
@@ -246,12 +250,17 @@ def run_persona(cfg: PersonaBenchConfig, setup: Setup, persona_name: str,
             feat_acc = _strict_acc(test, ids, rule.sign * setup.features[rule.feature])
             primary_acc = max(_strict_acc(test, ids, s * setup.features[persona.primary])
                               for s in (1, -1))
+            if cfg.all_trajectories:
+                keep = np.arange(ds.n)
+            else:
+                keep = np.asarray(sorted({index[t] for lab in labels + test
+                                          for t in (lab.left, lab.right)}))
             for vname, vcfg in variants.items():
                 t0 = time.perf_counter()
                 res = train_reward_model(
-                    ds.arrays["obs"], ds.arrays["actions"], ids, labels,
-                    dataclasses.replace(vcfg, seed=int(seed)), hand_stats=hand,
-                    test_labels=test, oracle_scores=scores, log=None)
+                    ds.arrays["obs"][keep], ds.arrays["actions"][keep],
+                    [ids[i] for i in keep], labels, dataclasses.replace(vcfg, seed=int(seed)),
+                    hand_stats=hand, test_labels=test, oracle_scores=scores[keep], log=None)
                 m = res.metrics
                 n_test = int(m["test_n_strict"])
                 acc = float(m["test_accuracy"])
@@ -259,6 +268,7 @@ def run_persona(cfg: PersonaBenchConfig, setup: Setup, persona_name: str,
                 row = {
                     "persona": persona_name, "seed": int(seed), "size": int(size),
                     "variant": vname, "n_train_strict": int(len(left)),
+                    "n_trajectories_given": int(len(keep)),
                     "heldout_accuracy": acc, "heldout_ci95": [lo, hi],
                     "heldout_n_strict": n_test,
                     "train_accuracy": m.get("train_accuracy"),

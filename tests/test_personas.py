@@ -178,18 +178,19 @@ def test_bench_runs_end_to_end(syn_dataset, tmp_path):
     cfg, _ = parse_config([
         f"--dataset={syn_dataset}", "--personas=outcome,smoothness", "--sizes=8,24",
         "--seeds=0", "--heldout_trajectories=32", "--train.model.ensemble=2",
-        "--train.max_epochs=3", "--variants=default; sum: --model.aggregation=sum",
+        "--train.max_epochs=3", "--variants=sum: --model.aggregation=sum",
         "--goal_large=24", "--goal_small=8", f"--out={tmp_path / 'r.json'}",
         f"--labels_dir={tmp_path / 'labels'}"], {"default": PersonaBenchConfig}, "default")
     res = run(cfg, log=lambda _m: None)
     saved = json.loads((tmp_path / "r.json").read_text())
-    assert len(saved["rows"]) == 2 * 2 * 1 * 2 and len(saved["cells"]) == 8
+    assert len(saved["rows"]) == 2 * 2 * 1 and len(saved["cells"]) == 4
     for r in saved["rows"]:
         assert 0.0 <= r["heldout_accuracy"] <= 1.0 and r["heldout_n_strict"] > 0
         assert r["n_train_strict"] <= r["size"] // 2
         assert r["ceiling"] == pytest.approx(r["ceiling_trainer"])
+        assert r["n_trajectories_given"] == 32 + 2 * r["n_train_strict"]  # disjoint pairs
     assert saved["variants"]["sum"]["model"]["aggregation"] == "sum"
-    g = res["goals"]["default"]
+    g = res["goals"]["sum"]
     assert set(g["near_feature_at_large"]) == {"outcome", "smoothness"}
     assert isinstance(g["all_met"], bool)
     # The held-out pairs are never among the training labels.

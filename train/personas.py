@@ -14,7 +14,7 @@ labeller notices:
 * ``smoothness``: only how smoothly the commands change: minus the log of the mean
   squared action change per step (one unit is a factor e, about 2.7x, in jitter).
 * ``safety``: never tilt the cup. Knocked over (tilt past 60 degrees at any time) is
-  worst by far (-10); tilt beyond a 5-degree tolerance costs a unit per 5 degrees; then
+  worst by far (-10); tilt beyond a 3-degree tolerance costs a unit per 3 degrees; then
   progress to the goal (the fraction of the start distance covered) breaks ties.
 * ``speed``: how early the cup first reached the goal marker (its base within the goal
   radius): a reaching trajectory scores 1 + 2 (1 - t_reach / T), so it beats any that
@@ -51,8 +51,8 @@ Arrays = Mapping[str, np.ndarray]
 KNOCKED_COS = 0.5         # cos(tilt) below this (tilt > 60 degrees): knocked over
 UPRIGHT_COS = 0.9         # cos(tilt) above this (tilt < 26 degrees): standing (env's test)
 OUTCOME_DIST_UNIT = 0.05  # m of final cup-goal distance a labeller counts as one unit
-SAFETY_TOL_DEG = 5.0      # tilt a safety-first labeller does not notice
-SAFETY_DEG_UNIT = 5.0     # degrees of tilt beyond the tolerance that count as one unit
+SAFETY_TOL_DEG = 3.0      # tilt a safety-first labeller does not notice (a cup settling)
+SAFETY_DEG_UNIT = 3.0     # degrees of tilt beyond the tolerance that count as one unit
 MIN_START_DIST = 0.05     # m; floor on the start distance when progress is a fraction
 
 
@@ -116,7 +116,7 @@ def smoothness_score(arrays: Arrays, goal_radius: float = 0.06) -> np.ndarray:
 
 
 def safety_score(arrays: Arrays, goal_radius: float = 0.06) -> np.ndarray:
-    """Never tilt the cup: knocked over -10, each 5 degrees of tilt past 5 degrees -1,
+    """Never tilt the cup: knocked over -10, each 3 degrees of tilt past 3 degrees -1,
     then progress (at most 1, so it only decides between equally safe trajectories)."""
     up = _up_z(arrays)
     knocked = (up.min(axis=1) < KNOCKED_COS).astype(np.float64)
@@ -156,16 +156,17 @@ class Persona:
         return f"sim:persona_{self.name}"
 
 
-# Temperatures: about a quarter to half of a unit, so near pairs are coin flips and
-# clear ones almost never wrong (noise-free ceilings around 85-95 % on mixed data).
+# Temperatures: a small fraction of a unit, so near pairs are coin flips and clear ones
+# almost never wrong; chosen so each persona's noisy labels agree with its own noise-free
+# score on about 9 pairs in 10 of a collected mixed dataset (BENCHMARKS.md, "Personas").
 PERSONAS: dict[str, Persona] = {
-    "outcome": Persona("outcome", outcome_score, 0.5, "final_distance",
+    "outcome": Persona("outcome", outcome_score, 0.3, "final_distance",
                        description="final distance, standing and placed at the end"),
-    "smoothness": Persona("smoothness", smoothness_score, 0.3, "action_change",
+    "smoothness": Persona("smoothness", smoothness_score, 0.15, "action_change",
                           description="smooth commands only"),
-    "safety": Persona("safety", safety_score, 0.3, "max_tilt",
+    "safety": Persona("safety", safety_score, 0.2, "max_tilt",
                       description="never tilt the cup; progress breaks ties"),
-    "speed": Persona("speed", speed_score, 0.2, "time_to_goal",
+    "speed": Persona("speed", speed_score, 0.08, "time_to_goal",
                      description="reach the goal early; else progress"),
 }
 
