@@ -158,7 +158,8 @@ class Persona:
 
 # Temperatures: a small fraction of a unit, so near pairs are coin flips and clear ones
 # almost never wrong; chosen so each persona's noisy labels agree with its own noise-free
-# score on about 9 pairs in 10 of a collected mixed dataset (BENCHMARKS.md, "Personas").
+# score on about 9 pairs in 10 of a collected mixed dataset (BENCHMARKS.md, "Reward
+# model against test personas").
 PERSONAS: dict[str, Persona] = {
     "outcome": Persona("outcome", outcome_score, 0.3, "final_distance",
                        description="final distance, standing and placed at the end"),
