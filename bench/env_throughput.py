@@ -7,8 +7,11 @@ Random actions in [-1, 1]; one compiled function per batch size (``jit(vmap(rese
 then lax.scan(step)))``); timed on the second call so compilation is reported apart.
 ``--rewards=learned`` runs the same env with a (randomly initialised) learned
 preference reward fused into the step, to price the fusion against the hand-coded
-reward in the same run.  ``--scripted_episodes=N`` also reports the scripted
-controller's success rate over N randomised episodes.
+reward in the same run; ``learned_discounted``, ``learned_inputs`` (every input
+group) and ``learned_segment`` are the reward model's options (``LEARNED``). For each
+learned reward the reward function alone is timed too (``jit(vmap)`` over a batch of
+contexts), as a share of the hand-coded env's step.  ``--scripted_episodes=N`` also
+reports the scripted controller's success rate over N randomised episodes.
 """
 
 from __future__ import annotations
@@ -22,20 +25,46 @@ import numpy as np
 from common import io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
+# Learned rewards by name: RewardModelConfig overrides (the default model, and options).
+LEARNED: dict[str, dict] = {
+    "learned": {},
+    "learned_discounted": {"aggregation": "discounted"},
+    "learned_inputs": {"inputs": ("obs", "action", "dobs", "prev_action", "daction",
+                                  "progress", "last", "start", "jerk")},
+    "learned_segment": {"architecture": "segment"},
+}
+
 
 def make_env(reward: str, config: EnvConfig) -> CupPlacementEnv:
     if reward == "hand":
         return CupPlacementEnv(config)
-    if reward == "learned":
+    if reward in LEARNED:
         from mjx_stretch.env import OBS_SIZE
         from mjx_stretch.rewards import HandCodedReward
         from models.reward_model import LearnedReward, RewardModelConfig
 
-        learned = LearnedReward(RewardModelConfig(), obs_size=OBS_SIZE,
+        learned = LearnedReward(RewardModelConfig(**LEARNED[reward]), obs_size=OBS_SIZE,
                                 hand=HandCodedReward(config.reward), hand_weight=0.0,
                                 learned_weight=1.0)
         return CupPlacementEnv(config, reward_fn=learned, reward_params=learned.init_params())
-    raise SystemExit(f"unknown reward {reward!r} (hand, learned)")
+    raise SystemExit(f"unknown reward {reward!r} (hand, {', '.join(LEARNED)})")
+
+
+def time_reward_fn(env: CupPlacementEnv, batch: int, repeats: int = 20) -> float:
+    """Seconds per call of the env's reward function alone on ``batch`` contexts."""
+    from mjx_stretch.rewards import RewardContext, context_shapes
+
+    shapes = context_shapes(env.observation_size, env.action_size)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(shapes))
+    ctx = RewardContext(**{k: jax.random.normal(key, (batch, *s)) for key, (k, s) in
+                           zip(keys, shapes.items(), strict=True)})
+    fn = jax.jit(jax.vmap(lambda c: env.reward_fn(env.reward_params, c)[0]))
+    fn(ctx).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(ctx)
+    out.block_until_ready()
+    return (time.perf_counter() - t0) / repeats
 
 
 def time_batch(env: CupPlacementEnv, batch: int, steps: int, seed: int = 0) -> dict:
@@ -107,6 +136,8 @@ def main(argv: list[str] | None = None) -> dict:
         env = make_env(reward, config)
         for b in batches:
             row = {"reward": reward, **time_batch(env, b, steps)}
+            if reward != "hand":
+                row["reward_fn_s"] = time_reward_fn(env, b)
             rows.append(row)
             print(f"| {reward} | {b:,} | {row['compile_s']:.1f} | "
                   f"{row['control_steps_per_s']:,.0f} | {row['physics_steps_per_s']:,.0f} |",
@@ -116,8 +147,10 @@ def main(argv: list[str] | None = None) -> dict:
         for r in rows:
             if r["reward"] != rewards[0]:
                 slow = base[r["batch"]] / r["control_steps_per_s"] - 1
+                alone = r["reward_fn_s"] * base[r["batch"]] / r["batch"]
                 print(f"{r['reward']} vs {rewards[0]} at batch {r['batch']:,}: "
-                      f"{slow:+.1%} time per step")
+                      f"{slow:+.1%} time per step; the reward function alone "
+                      f"{alone:.1%} of the {rewards[0]} step")
     result = {"device": device.device_kind, "backend": jax.default_backend(), "rows": rows}
     if scripted_n:
         result["scripted"] = scripted_success(config, scripted_n)

@@ -66,7 +66,7 @@ class BenchConfig:
     ensembles: tuple[int, ...] = (1, 5)
     hidden_sizes: tuple[int, ...] = (64, 64)
     batch_size: int = 32
-    use_next_obs: bool = True  # false: the literal (o_t, a_t) step input
+    inputs: tuple[str, ...] = ("obs", "action", "dobs")  # obs,action: the literal (o_t, a_t)
     dataset: str = ""  # also run the accuracy experiment on this dataset
     time: bool = True  # run the timing part (--time=false for accuracy only)
     sizes: tuple[int, ...] = (50, 500)
@@ -104,7 +104,7 @@ def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
     for mode in cfg.modes:
         for ens in cfg.ensembles:
             model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
-                                      use_next_obs=cfg.use_next_obs)
+                                      inputs=cfg.inputs)
             tc = RewardTrainConfig(mode=mode, model=model, batch_size=cfg.batch_size,
                                    max_epochs=cfg.epochs, patience=cfg.epochs)
             r = train_reward_model(data.obs, data.actions, data.traj_ids, data.labels, tc,
@@ -184,16 +184,17 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
             for mode in cfg.modes:
                 for ens in cfg.ensembles:
                     model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
-                                              use_next_obs=cfg.use_next_obs)
+                                              inputs=cfg.inputs)
                     tc = RewardTrainConfig(mode=mode, model=model, seed=seed,
                                            batch_size=cfg.batch_size)
                     t0 = time.perf_counter()
                     r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
                                            tr_labels, tc, hand=_NoHand(), hand_stats=hand_stats,
-                                           oracle_scores=tr_oracle, log=None)
+                                           oracle_scores=tr_oracle, log=None,
+                                           arrays=tr.arrays)
                     ev = evaluate_preferences(r.reward, r.params, test.arrays["obs"],
                                               test.arrays["actions"], test.ids, test_labels,
-                                              mode=mode)
+                                              mode=mode, arrays=test.arrays)
                     m = r.metrics
                     results.append({
                         "pairs": n, "mode": mode, "ensemble": ens, "seed": seed,

@@ -1,24 +1,33 @@
-"""The preference reward model: a per-step Flax MLP, its two losses, and the RewardFn.
+"""The preference reward model: a per-step Flax MLP (optionally with a segment
+transformer that weights the steps), its two losses, and the RewardFn.
 
 The study trained an MLP classifier whose sigmoid output ``p`` is the probability that a
 trajectory ``tau = ((o_1, a_1), ..., (o_k, a_k))`` was preferred over the one it was
-paired with, and used ``r = log(p / (1 - p))`` (its Eq. 3) as the reward. Here the
-network scores each step, ``s_t = f(o_t, a_t)``, and the trajectory's logit is the
-*mean* of its step scores, so
+paired with, and used ``r = log(p / (1 - p))`` (its Eq. 3) as the reward. Here a network
+scores each step, ``s_t = f(x_t)`` with ``x_t`` the step's features (``INPUTS``: by
+default ``o_t, a_t, o_{t+1} - o_t``; the previous action, progress, the last-step flag
+... on request), all read from the env's ``RewardContext``, so a stored trajectory
+(``mjx_stretch.rewards.context_from_arrays``) and the env step give identical inputs.
+The trajectory's logit is a weighted sum of step scores,
 
-    logit(tau) = (1/k) sum_t s_t,     p(tau) = sigmoid(logit(tau)),
-    log(p / (1 - p)) = logit(tau) = (1/k) sum_t s_t,
+    logit(tau) = sum_t c_t s_t,     p(tau) = sigmoid(logit(tau)) = log-odds^-1,
 
-i.e. the paper's trajectory reward decomposes exactly into per-step rewards ``s_t``
-that SAC can use. Why the mean (``RewardModelConfig.aggregation``):
+with ``c_t = 1/k`` (the mean, the default), ``1`` (the sum, Christiano et al. 2017),
+``gamma^(k-1-t)`` normalised (discounted: the end counts most), or, with the ``segment``
+architecture, weights a small transformer computes from the whole segment (Preference
+Transformer, Kim et al. 2023). The paper's trajectory reward then decomposes into
+per-step rewards SAC can use. Why the mean by default:
 
 * the logit does not grow with the horizon, so the sigmoid is not saturated at
   initialisation for long episodes and the same model applies to clips of another
   length;
 * the per-step reward scale stays the same whatever ``k`` is;
-* for a fixed horizon it differs from the sum (Christiano et al. 2017) only by the
-  constant factor ``k``, which the reward normalisation below removes anyway, so the
-  learned ordering of trajectories and the policy SAC finds are the same.
+* for a fixed horizon it differs from the sum only by the constant factor ``k``, which
+  the reward normalisation below removes anyway, so the learned ordering of
+  trajectories and the policy SAC finds are the same.
+
+Inside the env step only the per-step MLP runs (``LearnedReward.__call__``): a segment
+model's transformer needs the whole segment and is used to fit ``s_t`` offline.
 
 Two training modes use the same network (``train.reward``):
 
@@ -54,7 +63,7 @@ from flax import struct
 
 Array = jax.Array
 PyTree = Any
-Aggregation = Literal["mean", "sum"]
+Aggregation = Literal["mean", "sum", "discounted"]
 Mode = Literal["classifier", "bradley_terry"]
 
 ACTIVATIONS: Mapping[str, Callable[[Array], Array]] = {
@@ -64,7 +73,8 @@ ACTIVATIONS: Mapping[str, Callable[[Array], Array]] = {
     "gelu": nn.gelu,
     "elu": nn.elu,
 }
-AGGREGATIONS = ("mean", "sum")
+AGGREGATIONS = ("mean", "sum", "discounted")
+ARCHITECTURES = ("mlp", "segment")
 MODES = ("classifier", "bradley_terry")
 _STD_FLOOR = 1e-6
 
@@ -75,27 +85,36 @@ class RewardModelError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class RewardModelConfig:
-    """The architecture of the per-step preference MLP (what a checkpoint must match).
+    """The architecture of the preference reward model (what a checkpoint must match).
 
-    ``aggregation='mean'`` is the default and the project keeps to it (see the module
-    docstring); ``'sum'`` is there to reproduce Christiano et al. exactly.
-    ``input_clip`` bounds the standardised inputs so states far outside the labelled
-    data (which a policy optimising the learned reward will find) cannot drive the MLP
-    into arbitrary extrapolation. ``use_next_obs`` also feeds the step's observation
-    change ``o_{t+1} - o_t`` (``RewardContext.next_obs``), so a step's score can see what
-    that step achieved (e.g. the cup's progress to the goal) instead of inferring it
-    from the state alone. It is still a function of the trajectory the paper's classifier
-    saw (its ``o_{t+1}`` is the next element); ``False`` is the literal ``(o_t, a_t)``
-    step input. Defaults are the measured best (docs/REWARD_MODEL.md): ReLU, 5 members,
-    next-observation input.
+    A step's score ``s_t`` is a small MLP of the step's features, named groups read
+    from the env's ``RewardContext`` (``INPUTS``); the trajectory's logit is a weighted
+    sum ``sum_t c_t s_t`` whose weights ``c_t`` come from ``aggregation`` and, with
+    ``architecture='segment'``, from a small transformer over the whole segment. Only
+    the per-step MLP runs inside the env step. Defaults are the measured best
+    (docs/REWARD_MODEL.md): ReLU, 5 members, mean of steps seeing obs, action and the
+    observation change.
     """
 
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "relu"
+    hidden_sizes: tuple[int, ...] = (64, 64)  # the per-step MLP's hidden layers
+    activation: str = "relu"  # one of ACTIVATIONS
+    # How step scores make the trajectory logit: mean (1/T each), sum (Christiano et
+    # al.), or discounted (gamma^(T-1-t), normalised to sum to 1: the end counts most).
     aggregation: str = "mean"
-    ensemble: int = 5
+    gamma: float = 0.98  # read only by aggregation='discounted'; 1 is the mean
+    ensemble: int = 5  # independently trained members, averaged after standardising
+    # Bound on the standardised inputs, so states far outside the labelled data (which a
+    # policy optimising the learned reward will find) cannot drive extrapolation.
     input_clip: float = 10.0
-    use_next_obs: bool = True
+    # Feature groups of a step, in this order (INPUTS says what each is); the default
+    # is (o_t, a_t, o_{t+1} - o_t).
+    inputs: tuple[str, ...] = ("obs", "action", "dobs")
+    # mlp: the trajectory logit is the aggregation of the step scores. segment: a
+    # transformer over the segment's steps re-weights them (Preference Transformer).
+    architecture: str = "mlp"
+    segment_width: int = 32  # the transformer's model width (segment only)
+    segment_layers: int = 1  # transformer blocks (segment only)
+    segment_heads: int = 2  # attention heads; must divide segment_width (segment only)
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -104,33 +123,178 @@ class RewardModelConfig:
         if self.aggregation not in AGGREGATIONS:
             raise RewardModelError(
                 f"aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
+        if not 0.0 < float(self.gamma) <= 1.0:
+            raise RewardModelError(f"gamma must be in (0, 1], got {self.gamma}")
         if int(self.ensemble) < 1:
             raise RewardModelError(f"ensemble must be >= 1, got {self.ensemble}")
         if any(int(h) < 1 for h in self.hidden_sizes):
             raise RewardModelError(f"hidden sizes must be positive, got {self.hidden_sizes}")
+        inputs = tuple(str(g) for g in self.inputs)
+        unknown = [g for g in inputs if g not in INPUTS]
+        if unknown or not inputs or len(set(inputs)) != len(inputs):
+            why = (f"unknown {', '.join(map(repr, unknown))}" if unknown
+                   else "none given" if not inputs else "a group named twice")
+            raise RewardModelError(f"inputs: {why} (known: {', '.join(INPUTS)})")
+        if self.architecture not in ARCHITECTURES:
+            raise RewardModelError(
+                f"architecture must be one of {ARCHITECTURES}, got {self.architecture!r}")
+        w, n_l, n_h = int(self.segment_width), int(self.segment_layers), int(self.segment_heads)
+        if w < 1 or n_l < 1 or n_h < 1 or w % n_h:
+            raise RewardModelError(
+                f"segment_width, segment_layers, segment_heads must be positive with the "
+                f"heads dividing the width, got {w}, {n_l}, {n_h}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        object.__setattr__(self, "inputs", inputs)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict (what checkpoints store)."""
         d = dataclasses.asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        d["inputs"] = list(self.inputs)
         return d
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> RewardModelConfig:
-        """Inverse of :meth:`to_json`; refuses unknown keys so a newer file is not misread."""
+        """Inverse of :meth:`to_json`; refuses unknown keys so a newer file is not misread.
+
+        A file written before ``inputs`` existed says ``use_next_obs``: true is the
+        default inputs, false ``(obs, action)``, the same model either way.
+        """
+        kw = dict(d)
+        if "use_next_obs" in kw and "inputs" not in kw:
+            kw["inputs"] = ("obs", "action", "dobs") if kw.pop("use_next_obs") else (
+                "obs", "action")
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
+        unknown = sorted(set(kw) - known)
         if unknown:
             raise RewardModelError(f"unknown reward-model config keys: {', '.join(unknown)}")
-        kw = dict(d)
-        if "hidden_sizes" in kw:
-            kw["hidden_sizes"] = tuple(kw["hidden_sizes"])
+        for k in ("hidden_sizes", "inputs"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
         return cls(**kw)
 
 
+# ----------------------------------------------------------------------------- step inputs
+
+# The feature groups a step's score can see, each a function of the env's RewardContext
+# (batched or not), so the env step and a stored trajectory give identical features.
+INPUTS: Mapping[str, str] = {
+    "obs": "observation before the action [D]",
+    "action": "the action taken [A]",
+    "dobs": "observation change o_{t+1} - o_t, what the step achieved [D]",
+    "prev_action": "the previous step's action, zeros on the first step [A]",
+    "daction": "action change a_t - a_{t-1}: an action-rate cost is a per-step function [A]",
+    "progress": "step / horizon, in [0, 1) [1]",
+    "last": "1 on the episode's last step, else 0: r_t = ... + last_t g(s_T) says how it "
+            "ends [1]",
+    "start": "cup and gripper displacement from where the episode began [6]",
+    "jerk": "gripper jerk, third difference of its positions g_{t+1}-3g_t+3g_{t-1}-g_{t-2} "
+            "[3]",
+}
+# Groups already bounded in [0, 1] are not standardised: the rare `last` indicator would
+# become ~sqrt(T) and be clipped.
+BOUNDED_INPUTS = ("progress", "last")
+# Dataset arrays (train/dataset.py layout) `context_from_arrays` reads besides obs and
+# actions, and those each group needs.
+CONTEXT_ARRAYS = ("cup_pos", "cup_up", "gripper_pos", "goal_pos", "grasped", "success")
+INPUT_ARRAYS: Mapping[str, tuple[str, ...]] = {
+    "start": ("cup_pos", "gripper_pos"), "jerk": ("gripper_pos",)}
+
+
+def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[str, int]:
+    """Width of each feature group, in order."""
+    size = {"obs": obs_size, "action": action_size, "dobs": obs_size,
+            "prev_action": action_size, "daction": action_size, "progress": 1, "last": 1,
+            "start": 6, "jerk": 3}
+    return {g: size[g] for g in inputs}
+
+
+def n_features(config: RewardModelConfig, obs_size: int, action_size: int) -> int:
+    """Width of a step's feature vector."""
+    return sum(input_sizes(config.inputs, obs_size, action_size).values())
+
+
+def step_features(inputs: Sequence[str], ctx: Any) -> Array:
+    """A step's raw features ``[..., F]`` from a ``RewardContext`` (any leading dims)."""
+
+    def group(g: str) -> Array:
+        if g == "obs":
+            return ctx.obs
+        if g == "action":
+            return ctx.action
+        if g == "dobs":
+            return ctx.next_obs - ctx.obs
+        if g == "prev_action":
+            return ctx.prev_action
+        if g == "daction":
+            return ctx.action - ctx.prev_action
+        if g == "progress":
+            return (ctx.step / ctx.horizon)[..., None]
+        if g == "last":
+            return (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
+        if g == "start":
+            return jnp.concatenate([ctx.cup_pos - ctx.start_cup_pos,
+                                    ctx.gripper_pos - ctx.start_gripper_pos], axis=-1)
+        h = ctx.gripper_hist  # jerk; rows: gripper at t-2, t-1, t
+        return ctx.gripper_pos - 3 * h[..., 2, :] + 3 * h[..., 1, :] - h[..., 0, :]
+
+    return jnp.concatenate([jnp.asarray(group(g), jnp.float32) for g in inputs], axis=-1)
+
+
+def _context_arrays(inputs: Sequence[str], obs: Any, actions: Any,
+                    arrays: Mapping[str, Any] | None) -> dict[str, Any]:
+    """What `context_from_arrays` reads: the given arrays, zeros for those no input reads."""
+    have = {k: v for k, v in (arrays or {}).items() if k in CONTEXT_ARRAYS}
+    have["obs"], have["actions"] = obs, actions
+    need = sorted({a for g in inputs for a in INPUT_ARRAYS.get(g, ())} - set(have))
+    if need:
+        groups = [g for g in inputs if set(INPUT_ARRAYS.get(g, ())) & set(need)]
+        raise RewardModelError(
+            f"the reward model's inputs {', '.join(groups)} need the dataset arrays "
+            f"{', '.join(need)}, which were not given (pass the dataset's arrays)")
+    lead_t1 = tuple(np.shape(obs)[:-1])
+    zeros = {"cup_pos": lead_t1 + (3,), "cup_up": lead_t1 + (3,),
+             "gripper_pos": lead_t1 + (3,), "grasped": lead_t1,
+             "success": tuple(np.shape(actions)[:-1]), "goal_pos": lead_t1[:-1] + (3,)}
+    for k, shape in zeros.items():
+        have.setdefault(k, np.zeros(shape, np.float32))
+    return {k: jnp.asarray(v, jnp.float32) for k, v in have.items()}
+
+
+def dataset_context(inputs: Sequence[str], obs: Any, actions: Any,
+                    arrays: Mapping[str, Any] | None = None) -> Any:
+    """Every step's ``RewardContext`` of stored trajectories (``context_from_arrays``).
+
+    ``obs [..., T+1, D]``, ``actions [..., T, A]``; ``arrays`` the dataset's other arrays
+    (``cup_pos``, ``gripper_pos``, ...). Arrays no input group reads may be absent (a
+    dataset of observations only) and are zeros here. Raises :class:`RewardModelError`
+    when a group needs an array that is not given.
+    """
+    from mjx_stretch.rewards import context_from_arrays
+
+    return context_from_arrays(_context_arrays(inputs, obs, actions, arrays))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _features_of(inputs: tuple[str, ...], arrays: dict[str, Array]) -> Array:
+    """`step_features` of `context_from_arrays`, compiled once per inputs and shapes."""
+    from mjx_stretch.rewards import context_from_arrays
+
+    return step_features(inputs, context_from_arrays(arrays))
+
+
+def trajectory_features(config: RewardModelConfig, obs: Any, actions: Any,
+                        arrays: Mapping[str, Any] | None = None) -> Array:
+    """Raw step features of stored trajectories, ``[..., T, F]`` (what the env step sees);
+    ``dataset_context`` says which ``arrays`` are needed."""
+    return _features_of(config.inputs, _context_arrays(config.inputs, obs, actions, arrays))
+
+
+# ----------------------------------------------------------------------------- networks
+
+
 class StepMLP(nn.Module):
-    """Scores one (normalised observation, normalised action) step: ``[..., F] -> [...]``.
+    """Scores one step from its normalised features: ``[..., F] -> [...]``.
 
     The output layer starts at zero so an untrained model says p = 0.5 for everything
     (no preference) instead of a random one.
@@ -147,66 +311,96 @@ class StepMLP(nn.Module):
         return nn.Dense(1, kernel_init=nn.initializers.zeros)(x)[..., 0]
 
 
+class SegmentWeights(nn.Module):
+    """Importance logits of a segment's steps: ``[..., T, F] -> [..., T]`` (Kim et al. 2023).
+
+    Pre-norm transformer blocks (bidirectional self-attention: the weights are used
+    offline only, on whole segments) over step embeddings that also see the position
+    ``t / T`` and a last-step flag, so "how it ends" can get the weight. The output
+    layer starts at zero: an untrained model weights the steps as the aggregation does.
+    """
+
+    width: int = 32
+    layers: int = 1
+    heads: int = 2
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        t = x.shape[-2]
+        pos = jnp.arange(t, dtype=jnp.float32) / t
+        extra = jnp.stack([pos, (jnp.arange(t) == t - 1).astype(jnp.float32)], axis=-1)
+        extra = jnp.broadcast_to(extra, (*x.shape[:-1], 2))
+        h = nn.Dense(self.width)(jnp.concatenate([x, extra], axis=-1))
+        for _ in range(self.layers):
+            h = h + nn.MultiHeadDotProductAttention(
+                num_heads=self.heads, qkv_features=self.width,
+                deterministic=True)(nn.LayerNorm()(h))  # self-attention: keys = queries
+            y = nn.gelu(nn.Dense(2 * self.width)(nn.LayerNorm()(h)))
+            h = h + nn.Dense(self.width)(y)
+        return nn.Dense(1, kernel_init=nn.initializers.zeros)(nn.LayerNorm()(h))[..., 0]
+
+
+def _head(config: RewardModelConfig) -> StepMLP:
+    return StepMLP(config.hidden_sizes, config.activation)
+
+
+def _weights_net(config: RewardModelConfig) -> SegmentWeights:
+    return SegmentWeights(config.segment_width, config.segment_layers, config.segment_heads)
+
+
+def head_params(config: RewardModelConfig, params: PyTree) -> PyTree:
+    """The per-step MLP's params (what the env step evaluates) from the model's params."""
+    return params["head"] if config.architecture == "segment" else params
+
+
 @struct.dataclass
 class NormStats:
     """Statistics of the training data stored with the model (all arrays, so data).
 
-    ``obs_*``/``act_*``/``dobs_*`` (observation change, used with ``use_next_obs``)
-    standardise the MLP's inputs; ``score_mean``/``score_std`` ``[M]``
-    standardise each ensemble member's step score over the dataset's steps;
-    ``out_scale``/``out_shift`` then map the member average onto the per-step
-    statistics of the hand-coded reward, so SAC hyperparameters tuned for that reward
-    carry over (identity when those statistics are not known).
+    ``in_mean``/``in_std`` ``[F]`` standardise each step feature (groups in
+    ``BOUNDED_INPUTS`` keep 0/1); ``score_mean``/``score_std`` ``[M]`` standardise
+    each ensemble member's step score over the dataset's steps; ``out_scale``/
+    ``out_shift`` then map the member average onto the per-step statistics of the
+    hand-coded reward, so SAC hyperparameters tuned for that reward carry over
+    (identity when those statistics are not known).
     """
 
-    obs_mean: Array
-    obs_std: Array
-    act_mean: Array
-    act_std: Array
-    dobs_mean: Array
-    dobs_std: Array
+    in_mean: Array
+    in_std: Array
     score_mean: Array
     score_std: Array
     out_shift: Array
     out_scale: Array
 
     @classmethod
-    def identity(cls, obs_size: int, action_size: int, ensemble: int = 1) -> NormStats:
+    def identity(cls, n_in: int, ensemble: int = 1) -> NormStats:
         """No-op statistics, the starting point before any data is seen."""
         f = jnp.float32
-        return cls(
-            obs_mean=jnp.zeros((obs_size,), f), obs_std=jnp.ones((obs_size,), f),
-            act_mean=jnp.zeros((action_size,), f), act_std=jnp.ones((action_size,), f),
-            dobs_mean=jnp.zeros((obs_size,), f), dobs_std=jnp.ones((obs_size,), f),
-            score_mean=jnp.zeros((ensemble,), f), score_std=jnp.ones((ensemble,), f),
-            out_shift=jnp.zeros((), f), out_scale=jnp.ones((), f))
+        return cls(in_mean=jnp.zeros((n_in,), f), in_std=jnp.ones((n_in,), f),
+                   score_mean=jnp.zeros((ensemble,), f), score_std=jnp.ones((ensemble,), f),
+                   out_shift=jnp.zeros((), f), out_scale=jnp.ones((), f))
 
     def to_dict(self) -> dict[str, Array]:
         """Plain dict of the fields (what checkpoints store)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
-def input_stats(obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-feature mean/std of steps' inputs: obs ``[N, T+1, D]``, actions ``[N, T, A]``.
+def input_stats(config: RewardModelConfig, features: np.ndarray, obs_size: int,
+                action_size: int) -> dict[str, np.ndarray]:
+    """Per-feature mean/std over every step of raw features ``[..., T, F]``.
 
-    Observations before each action (``obs[:, :-1]``), the actions, and the observation
-    changes ``obs[:, 1:] - obs[:, :-1]``. Constant features (std below 1e-6: e.g. a
-    goal that never moves in a dataset) get std 1 so they are centred, not blown up.
+    Constant features (std below 1e-6: e.g. a goal that never moves in a dataset) get
+    std 1 so they are centred, not blown up; bounded groups keep mean 0, std 1.
     """
-    full = np.asarray(obs, np.float64)
-    o = full[:, :-1].reshape(-1, full.shape[-1])
-    do = np.diff(full, axis=1).reshape(-1, full.shape[-1])
-    a = np.asarray(actions, np.float64).reshape(-1, actions.shape[-1])
-
-    def ms(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m, s = x.mean(0), x.std(0)
-        return m.astype(np.float32), np.where(s < _STD_FLOOR, 1.0, s).astype(np.float32)
-
-    om, os_ = ms(o)
-    am, as_ = ms(a)
-    dm, ds = ms(do)
-    return {"obs_mean": om, "obs_std": os_, "act_mean": am, "act_std": as_,
-            "dobs_mean": dm, "dobs_std": ds}
+    x = np.asarray(features, np.float64).reshape(-1, np.shape(features)[-1])
+    m, s = x.mean(0), x.std(0)
+    s = np.where(s < _STD_FLOOR, 1.0, s)
+    i = 0
+    for g, n in input_sizes(config.inputs, obs_size, action_size).items():
+        if g in BOUNDED_INPUTS:
+            m[i:i + n], s[i:i + n] = 0.0, 1.0
+        i += n
+    return {"in_mean": m.astype(np.float32), "in_std": s.astype(np.float32)}
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -214,48 +408,103 @@ def input_stats(obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
 
 def init_mlp(config: RewardModelConfig, obs_size: int, action_size: int,
              rng: Array) -> PyTree:
-    """Fresh MLP params stacked over ``config.ensemble`` members (leading axis M)."""
-    net = StepMLP(config.hidden_sizes, config.activation)
-    n_in = obs_size * (2 if config.use_next_obs else 1) + action_size
+    """Fresh model params stacked over ``config.ensemble`` members (leading axis M).
+
+    ``mlp``: the per-step MLP's params; ``segment``: ``{"head": those, "weights": the
+    transformer's}``.
+    """
+    n_in = n_features(config, obs_size, action_size)
     x = jnp.zeros((n_in,), jnp.float32)
     keys = jax.random.split(rng, config.ensemble)
-    return jax.vmap(lambda k: net.init(k, x)["params"])(keys)
+
+    def one(k: Array) -> PyTree:
+        k_head, k_w = jax.random.split(k)
+        if config.architecture != "segment":
+            return _head(config).init(k, x)["params"]
+        seg = jnp.zeros((2, n_in), jnp.float32)
+        return {"head": _head(config).init(k_head, x)["params"],
+                "weights": _weights_net(config).init(k_w, seg)["params"]}
+
+    # One compiled program: op by op, a transformer's init compiles dozens of kernels.
+    return jax.jit(jax.vmap(one))(keys)
 
 
-def member_step_scores(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                       obs: Array, action: Array, next_obs: Array) -> Array:
-    """Raw step scores ``s_t`` of every member: ``[..., D], [..., A], [..., D] -> [M, ...]``.
-
-    ``obs`` is the observation before the action and ``next_obs`` the one after (read
-    only with ``config.use_next_obs``), as in ``RewardContext``.
-    """
-    net = StepMLP(config.hidden_sizes, config.activation)
-    parts = [(obs - norm.obs_mean) / norm.obs_std, (action - norm.act_mean) / norm.act_std]
-    if config.use_next_obs:
-        parts.append((next_obs - obs - norm.dobs_mean) / norm.dobs_std)
-    x = jnp.clip(jnp.concatenate(parts, axis=-1), -config.input_clip, config.input_clip)
-    return jax.vmap(lambda p: net.apply({"params": p}, x))(mlp)
+def normalise_inputs(config: RewardModelConfig, norm: NormStats, features: Array) -> Array:
+    """Standardised, clipped features ``[..., F]`` (the networks' input)."""
+    return jnp.clip((features - norm.in_mean) / norm.in_std,
+                    -config.input_clip, config.input_clip)
 
 
-def trajectory_step_scores(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                           obs: Array, actions: Array) -> Array:
-    """Step scores of trajectories in the dataset layout: obs ``[..., T+1, D]``, actions
-    ``[..., T, A]`` -> ``[M, ..., T]`` (step t sees ``obs[t]``, ``actions[t]``, ``obs[t+1]``)."""
-    return member_step_scores(config, mlp, norm, obs[..., :-1, :], actions, obs[..., 1:, :])
+def member_step_scores(config: RewardModelConfig, params: PyTree, norm: NormStats,
+                       features: Array) -> Array:
+    """Raw step scores ``s_t`` of every member from raw features: ``[..., F] -> [M, ...]``."""
+    x = normalise_inputs(config, norm, features)
+    head = head_params(config, params)
+    return jax.vmap(lambda p: _head(config).apply({"params": p}, x))(head)
 
 
-def aggregate(config: RewardModelConfig, step_scores: Array, axis: int = -1) -> Array:
-    """Trajectory logit from step scores along the time ``axis`` (mean or sum)."""
+def aggregation_weights(config: RewardModelConfig, horizon: int) -> Array:
+    """The aggregation's step weights ``c_t`` ``[T]``: ``1/T``, ``1``, or
+    ``gamma^(T-1-t) / sum_k gamma^k`` (discounted: weighted to the end, summing to 1)."""
+    t = jnp.arange(horizon, dtype=jnp.float32)
     if config.aggregation == "mean":
-        return jnp.mean(step_scores, axis=axis)
-    return jnp.sum(step_scores, axis=axis)
+        return jnp.full((horizon,), 1.0 / horizon, jnp.float32)
+    if config.aggregation == "sum":
+        return jnp.ones((horizon,), jnp.float32)
+    w = jnp.power(jnp.float32(config.gamma), horizon - 1 - t)
+    return w / jnp.sum(w)
 
 
-def member_trajectory_logits(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                             obs: Array, actions: Array) -> Array:
-    """Raw trajectory logits per member: obs ``[..., T+1, D]`` (the dataset's layout, the
-    state after reset first), actions ``[..., T, A]`` -> ``[M, ...]``."""
-    return aggregate(config, trajectory_step_scores(config, mlp, norm, obs, actions))
+def weight_total(config: RewardModelConfig, horizon: int) -> float:
+    """``sum_t c_t``: T for the sum, 1 otherwise (segment weights keep it)."""
+    return float(horizon) if config.aggregation == "sum" else 1.0
+
+
+def step_weight(config: RewardModelConfig, step: Array, horizon: Array) -> Array | float:
+    """The env's weight on step ``step`` of ``horizon``: ``T c_t / sum_t c_t``.
+
+    So the episode return of the env's reward is ``T / sum_t c_t`` times the trajectory
+    logit the model was trained on: the ordering of episodes that SAC's return follows is
+    the model's. 1 for the mean and the sum; the segment architecture's learned weights
+    need the whole segment, so the env uses the aggregation's.
+    """
+    if config.aggregation != "discounted":
+        return 1.0
+    g = jnp.float32(config.gamma)
+    total = horizon if config.gamma == 1.0 else (1.0 - jnp.power(g, horizon)) / (1.0 - g)
+    return horizon * jnp.power(g, horizon - 1.0 - step) / total
+
+
+def member_scores_and_weights(config: RewardModelConfig, params: PyTree, norm: NormStats,
+                              features: Array) -> tuple[Array, Array]:
+    """Step scores and trajectory weights of whole segments: features ``[..., T, F]`` ->
+    ``s, c`` both ``[M, ..., T]``; the member's logit is ``sum_t c_t s_t``.
+
+    ``mlp``: ``c`` is the aggregation's. ``segment``: ``c = softmax_t(a_t + log c0_t) *
+    sum c0`` with ``a`` the transformer's importance logits and ``c0`` the aggregation's
+    weights, so the weights keep the aggregation's total (the standardisation below
+    still applies) and an untrained transformer (``a = 0``) is the plain aggregation.
+    """
+    x = normalise_inputs(config, norm, features)
+    horizon = features.shape[-2]
+    c0 = aggregation_weights(config, horizon)
+
+    def one(p: PyTree) -> tuple[Array, Array]:
+        s = _head(config).apply({"params": head_params(config, p)}, x)
+        if config.architecture != "segment":
+            return s, jnp.broadcast_to(c0, s.shape)
+        a = _weights_net(config).apply({"params": p["weights"]}, x)
+        c = jax.nn.softmax(a + jnp.log(c0), axis=-1) * weight_total(config, horizon)
+        return s, c
+
+    return jax.vmap(one)(params)
+
+
+def member_trajectory_logits(config: RewardModelConfig, params: PyTree, norm: NormStats,
+                             features: Array) -> Array:
+    """Raw trajectory logits per member from raw features ``[..., T, F]`` -> ``[M, ...]``."""
+    s, c = member_scores_and_weights(config, params, norm, features)
+    return jnp.sum(c * s, axis=-1)
 
 
 def standardise_members(norm: NormStats, member_values: Array) -> Array:
@@ -265,28 +514,30 @@ def standardise_members(norm: NormStats, member_values: Array) -> Array:
             / norm.score_std.reshape(-1, *extra))
 
 
-def normalised_step_reward(config: RewardModelConfig, mlp: PyTree, norm: NormStats,
-                           obs: Array, action: Array, next_obs: Array) -> Array:
-    """The learned per-step reward SAC sees: ``[..., D], [..., A], [..., D] -> [...]``.
+def normalised_step_reward(config: RewardModelConfig, params: PyTree, norm: NormStats,
+                           features: Array, step: Array, horizon: Array) -> Array:
+    """The learned per-step reward SAC sees, from raw features ``[..., F] -> [...]``.
 
     Each member's score standardised by its own dataset statistics, averaged over
-    members, then mapped by ``out_scale``/``out_shift``. A positive affine map of
+    members, weighted by the aggregation's ``step_weight``, then mapped by
+    ``out_scale``/``out_shift``. For the mean and the sum a positive affine map of
     ``s_t`` per member, so for one member the ordering of trajectories (and the
     paper's ``log(p/(1-p))`` up to scale and shift) is unchanged.
     """
-    z = standardise_members(norm, member_step_scores(config, mlp, norm, obs, action, next_obs))
-    return jnp.mean(z, axis=0) * norm.out_scale + norm.out_shift
+    z = standardise_members(norm, member_step_scores(config, params, norm, features))
+    w = step_weight(config, step, horizon)
+    return jnp.mean(z, axis=0) * w * norm.out_scale + norm.out_shift
 
 
 def ensemble_trajectory_logit(config: RewardModelConfig, norm: NormStats,
                               member_logits: Array, horizon: int) -> Array:
-    """Aggregate of the normalised step rewards from raw member logits ``[M, ...]``.
+    """Weighted sum of the normalised step scores from raw member logits ``[M, ...]``.
 
-    For ``mean`` the aggregate of ``(s - mu)/sigma`` is ``(logit - mu)/sigma``; for
-    ``sum`` the shift is ``T mu``. This is the trajectory return (up to the final
-    affine map) that SAC optimises, so held-out accuracy is measured on it.
+    ``sum_t c_t (s_t - mu)/sigma = (logit - mu sum_t c_t)/sigma``. This orders
+    trajectories as the return of the env's reward does (``step_weight``), so held-out
+    accuracy is measured on it.
     """
-    c = 1.0 if config.aggregation == "mean" else float(horizon)
+    c = weight_total(config, horizon)
     extra = (1,) * (member_logits.ndim - 1)
     z = ((member_logits - c * norm.score_mean.reshape(-1, *extra))
          / norm.score_std.reshape(-1, *extra))
@@ -333,11 +584,15 @@ def pair_correct(logit_left: Array, logit_right: Array, target: Array) -> Array:
 
 
 class RewardContextLike(Protocol):
-    """The fields of ``mjx_stretch.rewards.RewardContext`` this module reads."""
+    """The fields of ``mjx_stretch.rewards.RewardContext`` every model reads (the
+    ``start`` and ``jerk`` inputs also read the cup and gripper positions)."""
 
     obs: Array
     action: Array
     next_obs: Array
+    prev_action: Array
+    step: Array
+    horizon: Array
 
 
 class RewardFnLike(Protocol):
@@ -409,7 +664,8 @@ class LearnedReward:
         """Untrained MLP (outputs 0), identity statistics, the default blend."""
         mlp = init_mlp(self.config, self.obs_size, self.action_size,
                        jax.random.PRNGKey(self.seed))
-        norm = NormStats.identity(self.obs_size, self.action_size, self.config.ensemble)
+        norm = NormStats.identity(n_features(self.config, self.obs_size, self.action_size),
+                                  self.config.ensemble)
         return self.make_params(mlp, norm)
 
     def make_params(self, mlp: PyTree, norm: NormStats, hand_weight: float | None = None,
@@ -424,8 +680,11 @@ class LearnedReward:
 
     def __call__(self, params: LearnedRewardParams,
                  ctx: Any) -> tuple[Array, dict[str, Array]]:
+        # Only the per-step MLP runs here (a segment model's transformer weights steps
+        # offline and needs the whole segment), so the env step costs a small MLP.
         learned = normalised_step_reward(self.config, params.mlp, params.norm,
-                                         ctx.obs, ctx.action, ctx.next_obs)
+                                         step_features(self.config.inputs, ctx), ctx.step,
+                                         ctx.horizon)
         hand_reward, hand_terms = self.hand(params.hand, ctx)
         reward = params.hand_weight * hand_reward + params.learned_weight * learned
         terms = dict(hand_terms)
@@ -433,14 +692,16 @@ class LearnedReward:
         terms["learned"] = learned
         return reward, terms
 
-    def trajectory_logits(self, params: LearnedRewardParams, obs: Array,
-                          actions: Array) -> Array:
+    def trajectory_logits(self, params: LearnedRewardParams, obs: Array, actions: Array,
+                          arrays: Mapping[str, Any] | None = None) -> Array:
         """Ensemble trajectory logit (normalised, before the final affine map).
 
-        ``obs [..., T+1, D]`` (dataset layout), ``actions [..., T, A]`` -> ``[...]``;
-        the higher of two is the predicted preferred trajectory.
+        ``obs [..., T+1, D]`` (dataset layout), ``actions [..., T, A]``, ``arrays`` the
+        dataset's other arrays where the inputs need them -> ``[...]``; the higher of two
+        is the predicted preferred trajectory.
         """
-        raw = member_trajectory_logits(self.config, params.mlp, params.norm, obs, actions)
+        feats = trajectory_features(self.config, obs, actions, arrays)
+        raw = member_trajectory_logits(self.config, params.mlp, params.norm, feats)
         return ensemble_trajectory_logit(self.config, params.norm, raw, actions.shape[-2])
 
 

@@ -10,7 +10,7 @@ import dataclasses
 import json
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -18,13 +18,18 @@ import numpy as np
 import pytest
 
 from common import io
+from mjx_stretch.rewards import RewardContext, context_shapes
 from models.reward_model import (
+    INPUTS,
     LearnedReward,
     RewardModelConfig,
     RewardModelError,
+    dataset_context,
     hand_coded_only,
+    member_step_scores,
     member_trajectory_logits,
-    trajectory_step_scores,
+    normalised_step_reward,
+    trajectory_features,
     with_blend,
 )
 from train.labels import PreferenceLabel
@@ -43,20 +48,6 @@ SMALL = dict(model=RewardModelConfig(hidden_sizes=(32, 32), ensemble=1), batch_s
              max_epochs=60, patience=15)
 
 
-class Ctx(NamedTuple):
-    """Stand-in for mjx_stretch.rewards.RewardContext (only the fields rewards read)."""
-
-    obs: jax.Array
-    action: jax.Array
-    next_obs: jax.Array
-    gripper_pos: jax.Array
-    cup_pos: jax.Array
-    goal_pos: jax.Array
-    cup_up: jax.Array
-    grasped: jax.Array
-    success: jax.Array
-
-
 @dataclasses.dataclass(frozen=True)
 class StandInHand:
     """A hand-coded reward with the RewardFn protocol: -w * |gripper - cup|."""
@@ -69,13 +60,16 @@ class StandInHand:
         return reach, {"reach": reach}
 
 
-def make_ctx(rng: np.random.Generator, batch: tuple[int, ...] = (), obs_size: int = OBS) -> Ctx:
-    def r(*shape: int) -> jax.Array:
-        return jnp.asarray(rng.normal(size=batch + shape), jnp.float32)
-
-    return Ctx(obs=r(obs_size), action=jnp.clip(r(ACT), -1, 1), next_obs=r(obs_size),
-               gripper_pos=r(3), cup_pos=r(3), goal_pos=r(3), cup_up=r(3),
-               grasped=jnp.zeros(batch), success=jnp.zeros(batch))
+def make_ctx(rng: np.random.Generator, batch: tuple[int, ...] = (),
+             obs_size: int = OBS) -> RewardContext:
+    """Random contexts (every field), steps of an episode of T."""
+    f = {k: jnp.asarray(rng.normal(size=batch + s), jnp.float32)
+         for k, s in context_shapes(obs_size, ACT).items()}
+    f.update(action=jnp.clip(f["action"], -1, 1), prev_action=jnp.clip(f["prev_action"], -1, 1),
+             grasped=jnp.zeros(batch), success=jnp.zeros(batch),
+             step=jnp.asarray(rng.integers(0, T, size=batch), jnp.float32),
+             horizon=jnp.full(batch, float(T)))
+    return RewardContext(**f)
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +131,8 @@ def test_cross_validated_ensemble_members_normalised_separately(data) -> None:
     assert len(set(np.round(np.asarray(p.norm.score_std), 6))) == 3  # own stats per member
     # Each member's step score, standardised with its own stats, is mean 0 / std 1 over
     # the data's steps.
-    raw = trajectory_step_scores(result.reward.config, p.mlp, p.norm,
-                                 jnp.asarray(data["obs"]), jnp.asarray(data["actions"]))
+    raw = member_step_scores(result.reward.config, p.mlp, p.norm, trajectory_features(
+        result.reward.config, data["obs"], data["actions"]))
     z = (raw - p.norm.score_mean[:, None, None]) / p.norm.score_std[:, None, None]
     np.testing.assert_allclose(z.mean(axis=(1, 2)), 0.0, atol=1e-3)
     np.testing.assert_allclose(z.std(axis=(1, 2)), 1.0, atol=1e-3)
@@ -148,11 +142,8 @@ def test_cross_validated_ensemble_members_normalised_separately(data) -> None:
 def test_learned_reward_matches_hand_scale(data, trained) -> None:
     """Over the dataset's steps the learned reward has the hand-coded reward's mean/std."""
     r, p = trained.reward, trained.params
-    obs = jnp.asarray(data["obs"][:, :T]).reshape(-1, OBS)
-    nxt = jnp.asarray(data["obs"][:, 1:]).reshape(-1, OBS)
-    act = jnp.asarray(data["actions"]).reshape(-1, ACT)
-    ctx = make_ctx(np.random.default_rng(0), (obs.shape[0],))._replace(
-        obs=obs, action=act, next_obs=nxt)
+    ctx = dataset_context(r.config.inputs, data["obs"], data["actions"])
+    ctx = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), ctx)  # every step
     _, terms = jax.jit(jax.vmap(r, in_axes=(None, 0)))(p, ctx)
     assert abs(float(terms["learned"].mean()) - (-0.5)) < 1e-3
     assert abs(float(terms["learned"].std()) - 0.2) < 1e-3
@@ -160,7 +151,7 @@ def test_learned_reward_matches_hand_scale(data, trained) -> None:
 
 def test_mean_aggregation_is_horizon_invariant() -> None:
     """A trajectory that loops back to its start, played twice, keeps its logit."""
-    cfg = RewardModelConfig(hidden_sizes=(8,), use_next_obs=True)
+    cfg = RewardModelConfig(hidden_sizes=(8,))
     reward = LearnedReward(cfg, obs_size=OBS, action_size=ACT, hand=StandInHand())
     p = reward.init_params()
     mlp = jax.tree.map(lambda x: x + 0.1, p.mlp)  # non-zero output layer
@@ -168,9 +159,9 @@ def test_mean_aggregation_is_horizon_invariant() -> None:
     o, a = rng.normal(size=(T, OBS)), rng.normal(size=(T, ACT))
     once = np.concatenate([o, o[:1]])
     twice = np.concatenate([o, o, o[:1]])
-    one = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(once), jnp.asarray(a))
-    two = member_trajectory_logits(cfg, mlp, p.norm, jnp.asarray(twice),
-                                   jnp.asarray(np.concatenate([a, a])))
+    one = member_trajectory_logits(cfg, mlp, p.norm, trajectory_features(cfg, once, a))
+    two = member_trajectory_logits(cfg, mlp, p.norm, trajectory_features(
+        cfg, twice, np.concatenate([a, a])))
     np.testing.assert_allclose(one, two, rtol=1e-5)
 
 
@@ -332,14 +323,11 @@ def test_switching_reward_params_does_not_retrace(tmp_path, trained) -> None:
 
 def test_learned_reward_in_jitted_vmapped_step(trained) -> None:
     """The RewardFn as the env uses it: unbatched ctx, vmapped over envs, under jit."""
-    try:
-        from mjx_stretch.rewards import HandCodedReward, RewardContext
-    except ImportError:  # the env room's module is not there yet
-        HandCodedReward, RewardContext = StandInHand, Ctx
+    from mjx_stretch.rewards import HandCodedReward
+
     reward = dataclasses.replace(trained.reward, hand=HandCodedReward())
     params = reward.make_params(trained.params.mlp, trained.params.norm, hand_weight=0.3)
-    c = make_ctx(np.random.default_rng(3), (64,))
-    ctx = RewardContext(**c._asdict())
+    ctx = make_ctx(np.random.default_rng(3), (64,))
     r, terms = jax.jit(jax.vmap(reward, in_axes=(None, 0)))(params, ctx)
     assert r.shape == (64,) and np.isfinite(np.asarray(r)).all()
     hand_r, hand_terms = jax.vmap(HandCodedReward(), in_axes=(None, 0))(params.hand, ctx)
@@ -363,11 +351,15 @@ def test_cli_trains_from_a_dataset_directory(tmp_path, capsys) -> None:
                      "left" if score[2 * i] > score[2 * i + 1] else "right") for i in range(20)]
     append_records(Path(root) / "labels" / "sim.jsonl", labels)
     out = tmp_path / "rm"
+    # The inputs that read the dataset's positions get them from its arrays.
     code = main([f"--dataset={root}", f"--out={out}", "--max_epochs=5",
-                 "--model.hidden_sizes=16,16", "--mode=bradley_terry"])
+                 "--model.hidden_sizes=16,16", "--mode=bradley_terry",
+                 "--model.inputs=obs,action,daction,start"])
     assert code == 0, capsys.readouterr().err
     reward, params = load_reward_model(out, hand=StandInHand(), obs_size=OBS)
-    assert params.norm.obs_mean.shape == (OBS,)
+    assert reward.config.inputs == ("obs", "action", "daction", "start")
+    assert params.norm.in_mean.shape == (OBS + 2 * ACT + 6,)
+    assert float(jnp.abs(params.norm.in_mean[-6:]).max()) > 0  # real displacements
     assert main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"]) == 1
     assert main(["--dataset=x", "--no_such_option=1"]) == 2
     assert "no_such_option" in capsys.readouterr().err
@@ -377,3 +369,135 @@ def test_cli_trains_from_a_dataset_directory(tmp_path, capsys) -> None:
     assert err == "error: in --model.*: ensemble must be >= 1, got 0", err
     assert main(["--dataset=x", "--ensemble=3"]) == 2  # the old flat option is refused
     assert "unknown option --ensemble" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- model options
+
+RICH = RewardModelConfig(hidden_sizes=(8,), ensemble=2, inputs=tuple(INPUTS),
+                         aggregation="discounted", gamma=0.8, architecture="segment",
+                         segment_width=8, segment_heads=2)
+OPTIONS = {
+    "sum": dict(aggregation="sum"),
+    "discounted": dict(aggregation="discounted", gamma=0.9),
+    "inputs": dict(inputs=("obs", "action", "prev_action", "daction", "progress", "last")),
+    "segment": dict(architecture="segment", segment_width=16, segment_layers=2),
+}
+
+
+def _perturbed(reward: LearnedReward, seed: int):
+    """Params with non-zero outputs and non-trivial input statistics (an untrained
+    model's zero output layer would make every comparison trivially equal)."""
+    rng = np.random.default_rng(seed)
+    p = reward.init_params()
+    mlp = jax.tree.map(lambda x: x + 0.3 * jnp.asarray(rng.normal(size=x.shape), x.dtype), p.mlp)
+    n = p.norm.in_mean.shape[0]
+    norm = p.norm.replace(in_mean=jnp.asarray(0.1 * rng.normal(size=n), jnp.float32),
+                          in_std=jnp.asarray(1 + 0.5 * rng.random(n), jnp.float32),
+                          score_mean=jnp.asarray([0.2, -0.1], jnp.float32),
+                          score_std=jnp.asarray([1.5, 0.7], jnp.float32),
+                          out_scale=jnp.float32(2.0), out_shift=jnp.float32(-0.3))
+    return reward.make_params(mlp, norm)
+
+
+def test_env_step_reward_equals_offline_step_scores() -> None:
+    """The learned reward the env step pays is the per-step reward computed offline
+    from the stored trajectory (context_from_arrays), every input group included."""
+    from mjx_stretch.env import CupPlacementEnv, EnvConfig
+    from mjx_stretch.rollout import make_rollout_fn
+
+    probe = CupPlacementEnv(EnvConfig(episode_length=10))
+    reward = LearnedReward(RICH, obs_size=probe.observation_size, hand=StandInHand())
+    params = _perturbed(reward, 0)
+    env = CupPlacementEnv(EnvConfig(episode_length=10), reward_fn=reward, reward_params=params)
+    tr = jax.tree.map(np.asarray, make_rollout_fn(
+        env, lambda s, k: jax.random.uniform(k, (6,), minval=-1, maxval=1), 3)(
+            jax.random.PRNGKey(1)))
+    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
+    arrays = dict(cup_pos=f["cup_pos"], cup_up=f["cup_up"], gripper_pos=f["gripper_pos"],
+                  grasped=f["grasped"], success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    paid = tr["metrics/reward/learned"]
+    assert paid.shape == (3, 10) and np.isfinite(paid).all() and paid.std() > 0.01
+    feats = trajectory_features(RICH, tr["obs"], tr["actions"], arrays)
+    steps = jnp.arange(10, dtype=jnp.float32)
+    offline = normalised_step_reward(RICH, params.mlp, params.norm, feats, steps, 10.0)
+    np.testing.assert_allclose(paid, offline, rtol=1e-4, atol=1e-5)
+    # The episode return orders episodes as the trained logit (the aggregation's weights).
+    logits = reward.trajectory_logits(
+        params.replace(mlp={"head": params.mlp["head"], "weights": jax.tree.map(
+            jnp.zeros_like, params.mlp["weights"])}), tr["obs"], tr["actions"], arrays)
+    ret = (paid - params.norm.out_shift) / params.norm.out_scale
+    np.testing.assert_allclose(ret.sum(1), 10 * np.asarray(logits), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("option", sorted(OPTIONS))
+def test_each_option_trains_and_round_trips(tmp_path, data, option) -> None:
+    model = dataclasses.replace(SMALL["model"], hidden_sizes=(16,), **OPTIONS[option])
+    result = fit(data, mode="bradley_terry", max_epochs=25, model=model)
+    m = result.metrics
+    assert m["test_accuracy"] > 0.65, m  # chance is 0.5 +- 0.02 on 600 test pairs
+    reward, params = load_reward_model(save_reward_model(tmp_path / "rm", result, plot=False),
+                                       hand=StandInHand(), obs_size=OBS, action_size=ACT)
+    assert reward.config == model
+    ctx = make_ctx(np.random.default_rng(1), (32,))
+    before = jax.vmap(result.reward, in_axes=(None, 0))(result.params, ctx)[0]
+    after = jax.vmap(reward, in_axes=(None, 0))(params, ctx)[0]
+    assert before.shape == (32,) and np.isfinite(np.asarray(before)).all()
+    np.testing.assert_array_equal(np.asarray(before), np.asarray(after))
+    obs, act = data["obs"][:20], data["actions"][:20]
+    np.testing.assert_array_equal(np.asarray(result.reward.trajectory_logits(result.params, obs,
+                                                                             act)),
+                                  np.asarray(reward.trajectory_logits(params, obs, act)))
+
+
+def test_segment_model_beats_the_mean_on_a_final_step_preference() -> None:
+    """A rater who judges only how an episode ends (the last step's progress: no mean of
+    per-step scores can single it out): the segment model's weights find the end."""
+    d = synthetic_preferences(600, horizon=T, obs_size=OBS, seed=4, tie_fraction=0.0,
+                              judge="last_step", beta=8.0)
+    data = {"obs": d.obs, "actions": d.actions, "ids": d.traj_ids, "labels": d.labels[:300],
+            "test": d.labels[300:], "oracle": d.true_return}
+    acc = {}
+    for arch in ("mlp", "segment"):
+        model = dataclasses.replace(SMALL["model"], architecture=arch)
+        acc[arch] = fit(data, mode="bradley_terry", model=model, learning_rate=3e-3,
+                        patience=30).metrics["test_accuracy"]
+    # 300 test pairs: chance 0.5 +- 0.03; the mean MLP stays near 0.65, the ceiling ~0.9.
+    assert acc["segment"] > acc["mlp"] + 0.05, acc
+
+
+def test_old_model_file_loads_with_its_old_behaviour() -> None:
+    """tests/data/reward_model_v2 was written before `inputs` existed (format 2, its
+    per-input normaliser); its step rewards and trajectory logits, as that code computed
+    them, are stored beside it."""
+    root = Path(__file__).parent / "data"
+    reward, params = load_reward_model(root / "reward_model_v2", hand=StandInHand())
+    assert reward.config.inputs == ("obs", "action", "dobs")
+    want = json.loads((root / "reward_model_v2_expected.json").read_text())
+    obs, act = (np.asarray(want[k], np.float32) for k in ("obs", "actions"))
+    ctx = dataset_context(reward.config.inputs, obs, act)
+    _, terms = jax.vmap(jax.vmap(reward, in_axes=(None, 0)), in_axes=(None, 0))(params, ctx)
+    np.testing.assert_allclose(terms["learned"], want["step_reward"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(reward.trajectory_logits(params, obs, act),
+                               want["trajectory_logit"], rtol=1e-6, atol=1e-6)
+
+
+def test_bad_model_options_name_the_cause(capsys) -> None:
+    for kw, msg in ((dict(inputs=("obs", "bogus")), "inputs: unknown 'bogus'"),
+                    (dict(inputs=()), "inputs: none given"),
+                    (dict(inputs=("obs", "obs")), "a group named twice"),
+                    (dict(aggregation="max"), "aggregation must be one of"),
+                    (dict(gamma=0.0), r"gamma must be in \(0, 1\]"),
+                    (dict(architecture="rnn"), "architecture must be one of"),
+                    (dict(segment_width=6, segment_heads=4), "heads dividing the width")):
+        with pytest.raises(RewardModelError, match=msg):
+            RewardModelConfig(**kw)
+    assert main(["--dataset=x", "--model.inputs=obs,bogus"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: in --model.*: inputs: unknown 'bogus' (known: obs,"), err
+    assert "\n" not in err
+    # A group that reads positions the data does not have says which and why.
+    obs = np.zeros((4, T + 1, OBS), np.float32)
+    with pytest.raises(RewardModelError, match="inputs start need the dataset arrays "
+                                               "cup_pos, gripper_pos"):
+        trajectory_features(RewardModelConfig(inputs=("obs", "start")), obs,
+                            np.zeros((4, T, ACT), np.float32))

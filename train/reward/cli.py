@@ -39,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = config.out or str(Path("runs") / "reward_models" / Path(config.dataset).name)
         result = train_reward_model(
             ds.arrays["obs"], ds.arrays["actions"], ds.ids, labels, config,
-            hand_stats=hand_step_stats(ds.arrays), test_labels=test)
+            hand_stats=hand_step_stats(ds.arrays), test_labels=test, arrays=ds.arrays)
         path = save_reward_model(out, result)
     except (DatasetError, LabelFormatError, RewardModelError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -221,19 +221,22 @@ class SyntheticPreferences:
     actions: np.ndarray  # [N, T, A]
     traj_ids: tuple[str, ...]
     labels: tuple[PreferenceLabel, ...]
-    true_return: np.ndarray  # [N] mean hidden step score
+    true_return: np.ndarray  # [N] the hidden score the rater judged
 
 
 def synthetic_preferences(n_pairs: int, horizon: int = 20, obs_size: int = 8,
                           action_size: int = 6, seed: int = 0, beta: float = 4.0,
                           tie_fraction: float = 0.1, skip_fraction: float = 0.0,
-                          first_id: int = 0) -> SyntheticPreferences:
+                          first_id: int = 0, judge: str = "mean") -> SyntheticPreferences:
     """``2 n_pairs`` random trajectories in disjoint random pairs, labelled by a noisy rater.
 
     Dynamics: ``o' = 0.9 o + 0.3 B a + noise``. Hidden step score (unknown to the model):
     ``h(o, a) = w . tanh(o) + 0.5 (v . o) a_0 - 0.2 |a|^2`` (nonlinear in the state,
     interacting with the action). The rater prefers left with probability
-    ``sigmoid(beta * dH / std(dH))`` where H is the trajectory's mean score, answers tie
+    ``sigmoid(beta * dH / std(dH))`` where H is the trajectory's mean score
+    (``judge='mean'``) or, a judgement of only how it ends that no average of the steps
+    can express, the last step's progress along the hidden direction ``w . (o_T -
+    o_{T-1})`` (``judge='last_step'``). The rater answers tie
     for the ``tie_fraction`` closest pairs, and skips ``skip_fraction`` of pairs.
     """
 
@@ -250,8 +253,10 @@ def synthetic_preferences(n_pairs: int, horizon: int = 20, obs_size: int = 8,
         obs[:, t + 1] = (0.9 * obs[:, t] + 0.3 * actions[:, t] @ b
                          + rng.normal(0, 0.1, (n, obs_size)))
     o = obs[:, :horizon]
+    if judge not in ("mean", "last_step"):
+        raise ValueError(f"judge must be 'mean' or 'last_step', got {judge!r}")
     h = np.tanh(o) @ w + 0.5 * (o @ v) * actions[..., 0] - 0.2 * np.square(actions).sum(-1)
-    ret = h.mean(axis=1)
+    ret = h.mean(axis=1) if judge == "mean" else (obs[:, -1] - obs[:, -2]) @ w
     ids = tuple(f"t{first_id + i:05d}" for i in range(n))
     order = rng.permutation(n)
     left, right = order[:n_pairs], order[n_pairs:]

@@ -7,7 +7,7 @@ import dataclasses
 import functools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -17,17 +17,20 @@ import optax
 
 from common.stats import wilson_interval
 from models.reward_model import (
+    CONTEXT_ARRAYS,
     LOSSES,
     LearnedReward,
     LearnedRewardParams,
     NormStats,
     RewardFnLike,
     RewardModelConfig,
-    aggregate,
     init_mlp,
     input_stats,
+    member_scores_and_weights,
+    member_step_scores,
     standardise_members,
-    trajectory_step_scores,
+    step_weight,
+    trajectory_features,
 )
 from train.labels import PreferenceLabel
 from train.reward.config import RewardTrainConfig
@@ -46,16 +49,18 @@ Array = jax.Array
 # ----------------------------------------------------------------------------- jitted pieces
 
 
-def _ensemble_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats, obs: Array,
-                      actions: Array) -> tuple[Array, Array]:
-    """Mean and mean square, over all steps, of the member-averaged standardised score."""
+def _ensemble_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats,
+                      features: Array) -> tuple[Array, Array]:
+    """Mean and mean square, over all steps, of the member-averaged standardised score
+    times the env's step weight (what the env pays before the output map)."""
+    horizon = features.shape[-2]
+    w = step_weight(cfg, jnp.arange(horizon, dtype=jnp.float32), jnp.float32(horizon))
 
-    def one(xs: tuple[Array, Array]) -> tuple[Array, Array]:
-        z = standardise_members(norm, trajectory_step_scores(cfg, mlp, norm, xs[0], xs[1]))
-        z = z.mean(0)
+    def one(f: Array) -> tuple[Array, Array]:
+        z = standardise_members(norm, member_step_scores(cfg, mlp, norm, f)).mean(0) * w
         return z.mean(), jnp.square(z).mean()
 
-    m1, m2 = jax.lax.map(one, (obs, actions), batch_size=64)
+    m1, m2 = jax.lax.map(one, features, batch_size=64)
     return m1.mean(), m2.mean()
 
 
@@ -73,19 +78,19 @@ def _make_epoch(cfg: RewardModelConfig, mode: str, optimizer: optax.GradientTran
     n_batches = math.ceil(n_train / batch_size)
     pad = n_batches * batch_size - n_train
 
-    def batch_loss(mlp: Any, norm: NormStats, obs: Array, actions: Array, left: Array,
+    def batch_loss(mlp: Any, norm: NormStats, features: Array, left: Array,
                    right: Array, target: Array, w: Array) -> Array:
         b = left.shape[0]
         idx = jnp.concatenate([left, right])
-        s = trajectory_step_scores(cfg, mlp, norm, obs[idx], actions[idx])  # [M, 2B, T]
-        logits = aggregate(cfg, s)
+        s, c = member_scores_and_weights(cfg, mlp, norm, features[idx])  # [M, 2B, T]
+        logits = jnp.sum(c * s, axis=-1)
         per = loss_pair(logits[:, :b], logits[:, b:], target[None, :])  # [M, B]
         member = jnp.sum(w * per, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1e-6)
         return jnp.sum(member)  # members are independent: the sum's gradient is each's own
 
     @jax.jit
-    def epoch(mlp: Any, opt_state: Any, key: Array, norm: NormStats, obs: Array,
-              actions: Array, left: Array, right: Array, target: Array,
+    def epoch(mlp: Any, opt_state: Any, key: Array, norm: NormStats, features: Array,
+              left: Array, right: Array, target: Array,
               train_rows: Array, weights: Array) -> tuple[Any, Any, Array]:
         perm = jax.random.permutation(key, train_rows)
         perm = jnp.concatenate([perm, -jnp.ones((pad,), perm.dtype)])
@@ -97,7 +102,7 @@ def _make_epoch(cfg: RewardModelConfig, mode: str, optimizer: optax.GradientTran
             r = jnp.where(valid, rows, 0)
             w = weights[:, r] * valid[None, :]
             loss, g = jax.value_and_grad(batch_loss)(
-                p, norm, obs, actions, left[r], right[r], target[r], w)
+                p, norm, features, left[r], right[r], target[r], w)
             upd, o = optimizer.update(g, o, p)
             return (optax.apply_updates(p, upd), o), loss
 
@@ -145,6 +150,7 @@ def train_reward_model(
     test_labels: Sequence[PreferenceLabel] | None = None,
     oracle_scores: np.ndarray | None = None,
     log: Callable[[str], None] | None = print,
+    arrays: Mapping[str, np.ndarray] | None = None,
 ) -> TrainResult:
     """Fit the preference MLP (``config.mode``) and build its ``LearnedReward``.
 
@@ -161,6 +167,8 @@ def train_reward_model(
       oracle_scores: optional ``[N]`` noise-free preference score per trajectory, to
         report the label-noise ceiling (``*_oracle_accuracy``).
       log: progress printer (None for silence).
+      arrays: the dataset's other arrays (``cup_pos``, ``gripper_pos``, ... in the
+        dataset layout), read where ``config.model.inputs`` need them (``INPUT_ARRAYS``).
 
     Raises:
       RewardModelError: unusable arrays or labels (missing trajectories, only ties,
@@ -203,11 +211,12 @@ def train_reward_model(
         test_table = pair_table(test_labels, traj_ids, config.include_ties, "test labels")
 
     stats_rows = np.flatnonzero(finite)
-    norm = NormStats.identity(d, a_size, cfg.ensemble).replace(
+    # Every step's features, built from the same RewardContext the env step passes.
+    feats = np.asarray(trajectory_features(cfg, obs, actions, _finite_arrays(arrays, finite)))
+    norm = NormStats.identity(feats.shape[-1], cfg.ensemble).replace(
         **{k: jnp.asarray(v) for k, v in
-           input_stats(obs[stats_rows], actions[stats_rows]).items()})
-    obs_j = jnp.asarray(obs)
-    act_j = jnp.asarray(actions)
+           input_stats(cfg, feats[stats_rows], d, a_size).items()})
+    feat_j = jnp.asarray(feats)
 
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
@@ -218,12 +227,12 @@ def train_reward_model(
 
     epoch_fn = _make_epoch(cfg, config.mode, optimizer, len(train_rows), config.batch_size)
     moments_fn = jax.jit(functools.partial(_trajectory_moments, cfg))
-    data = (norm, obs_j, act_j, jnp.asarray(table.left), jnp.asarray(table.right),
+    data = (norm, feat_j, jnp.asarray(table.left), jnp.asarray(table.right),
             jnp.asarray(table.target), jnp.asarray(train_rows, jnp.int32),
             jnp.asarray(train_w))
 
     def evaluate(p: Any) -> tuple[NormStats, np.ndarray]:
-        logits, m1, m2 = (np.asarray(x) for x in moments_fn(p, norm, obs_j, act_j))
+        logits, m1, m2 = (np.asarray(x) for x in moments_fn(p, norm, feat_j))
         return _score_norm(norm, m1[:, stats_rows], m2[:, stats_rows]), logits
 
     history: dict[str, list[float]] = {k: [] for k in (
@@ -267,7 +276,7 @@ def train_reward_model(
 
     mlp = best
     norm, logits = evaluate(mlp)
-    norm = _output_map(cfg, mlp, norm, obs_j[stats_rows], act_j[stats_rows],
+    norm = _output_map(cfg, mlp, norm, feat_j[stats_rows],
                        hand_stats if config.match_hand_scale else None)
     hand = hand if hand is not None else _default_hand()
     reward = LearnedReward(cfg, obs_size=d, action_size=a_size, hand=hand)
@@ -324,20 +333,37 @@ def train_reward_model(
                        config=config)
 
 
+def _finite_arrays(arrays: Mapping[str, np.ndarray] | None,
+                   finite: np.ndarray) -> dict[str, np.ndarray] | None:
+    """The dataset's other arrays with trajectories that are not finite zeroed, as the
+    observations and actions are (their labels are dropped; they only must not be NaN)."""
+    if arrays is None:
+        return None
+    out = {}
+    for k, v in arrays.items():
+        if k not in CONTEXT_ARRAYS:
+            continue
+        v = np.asarray(v)
+        if v.ndim and len(v) == len(finite) and np.issubdtype(v.dtype, np.floating):
+            v = np.where(finite.reshape(-1, *(1,) * (v.ndim - 1)), np.nan_to_num(v), 0.0)
+        out[k] = v
+    return out
+
+
 def _select_members(take_new: Array, new: Any, old: Any) -> Any:
     """Per ensemble member (leading axis), ``new`` where ``take_new`` else ``old``."""
     return jax.tree.map(
         lambda a, b: jnp.where(take_new.reshape(-1, *(1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def _output_map(cfg: RewardModelConfig, mlp: Any, norm: NormStats, obs: Array, actions: Array,
+def _output_map(cfg: RewardModelConfig, mlp: Any, norm: NormStats, features: Array,
                 target: tuple[float, float] | None) -> NormStats:
     """Final affine map so the learned step reward has the target mean/std over the data.
 
     The member average of standardised scores has mean 0 but std <= 1 (members disagree),
     so its std is measured once more and divided out.
     """
-    m1, m2 = jax.jit(functools.partial(_ensemble_moments, cfg))(mlp, norm, obs, actions)
+    m1, m2 = jax.jit(functools.partial(_ensemble_moments, cfg))(mlp, norm, features)
     std = float(np.sqrt(max(float(m2) - float(m1) ** 2, 0.0)))
     std = std if std > 1e-6 else 1.0
     t_mean, t_std = target if target is not None else (0.0, 1.0)

@@ -21,9 +21,9 @@ from models.reward_model import (
     LearnedRewardParams,
     NormStats,
     RewardModelConfig,
-    aggregate,
     ensemble_trajectory_logit,
-    trajectory_step_scores,
+    member_scores_and_weights,
+    trajectory_features,
 )
 from train.labels import PreferenceLabel
 from train.reward.data import PairTable, _check_arrays, _check_obs_size, pair_table
@@ -95,15 +95,16 @@ def out_of_fold_metrics(mode: str, member_logits: np.ndarray, table: PairTable,
 # ----------------------------------------------------------------------------- evaluation
 
 
-def _trajectory_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats, obs: Array,
-                        actions: Array) -> tuple[Array, Array, Array]:
-    """Per member and trajectory: logit, mean step score, mean squared step score [M, N]."""
+def _trajectory_moments(cfg: RewardModelConfig, mlp: Any, norm: NormStats,
+                        features: Array) -> tuple[Array, Array, Array]:
+    """Per member and trajectory from raw features ``[N, T, F]``: logit, mean step score,
+    mean squared step score, each ``[M, N]``."""
 
-    def one(xs: tuple[Array, Array]) -> tuple[Array, Array, Array]:
-        s = trajectory_step_scores(cfg, mlp, norm, xs[0], xs[1])  # [M, T]
-        return aggregate(cfg, s), s.mean(-1), jnp.square(s).mean(-1)
+    def one(f: Array) -> tuple[Array, Array, Array]:
+        s, c = member_scores_and_weights(cfg, mlp, norm, f)  # [M, T]
+        return jnp.sum(c * s, axis=-1), s.mean(-1), jnp.square(s).mean(-1)
 
-    out = jax.lax.map(one, (obs, actions), batch_size=64)
+    out = jax.lax.map(one, features, batch_size=64)
     return tuple(o.T for o in out)  # type: ignore[return-value]
 
 
@@ -159,11 +160,13 @@ def oracle_accuracy(table: PairTable, rows: np.ndarray, scores: np.ndarray) -> f
 def evaluate_preferences(reward: LearnedReward, params: LearnedRewardParams, obs: np.ndarray,
                          actions: np.ndarray, traj_ids: Sequence[str],
                          labels: Sequence[PreferenceLabel], mode: str = "classifier",
-                         include_ties: bool = False) -> dict[str, Any]:
+                         include_ties: bool = False,
+                         arrays: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Held-out metrics of a trained reward on other labels (e.g. a new labelling).
 
     Same definitions as training's ``val_*`` metrics: pair accuracy on strict answers
-    with the normalised ensemble logit, the mean loss of ``mode``.
+    with the normalised ensemble logit, the mean loss of ``mode``. ``arrays``: the
+    dataset's other arrays, where the model's inputs need them.
     """
     obs = np.asarray(obs, np.float32)
     actions = np.asarray(actions, np.float32)
@@ -171,8 +174,9 @@ def evaluate_preferences(reward: LearnedReward, params: LearnedRewardParams, obs
     _check_obs_size(reward, obs.shape[-1], "the evaluation data")
     table = pair_table(labels, traj_ids, include_ties)
     horizon = obs.shape[1] - 1
+    feats = trajectory_features(reward.config, obs, actions, arrays)
     logits, _, _ = jax.jit(functools.partial(_trajectory_moments, reward.config))(
-        params.mlp, params.norm, jnp.asarray(obs), jnp.asarray(actions))
+        params.mlp, params.norm, feats)
     return pair_metrics(reward.config, mode, params.norm, np.asarray(logits), table,
                         np.arange(len(table)), horizon)
 

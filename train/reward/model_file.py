@@ -26,8 +26,14 @@ from train.reward.data import _check_obs_size
 from train.reward.loop import TrainResult, _default_hand
 from train.reward.metrics import plot_accuracy_curve
 
-# 2: ensemble members, next-observation input and its normaliser (dobs_*).
-FORMAT_VERSION = 2
+# 3: the step input is named feature groups (`RewardModelConfig.inputs`) with one
+#    normaliser over all features (in_mean/in_std), aggregations, the segment model.
+# 2: ensemble members, next-observation input and its normaliser (dobs_*); still read.
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (2, 3)
+# Format 2's input normaliser, one pair per input; format 3 concatenates them.
+_V2_NORM = {"obs": ("obs_mean", "obs_std"), "action": ("act_mean", "act_std"),
+            "dobs": ("dobs_mean", "dobs_std")}
 MODEL_JSON = "reward_model.json"
 PARAMS_DIR = "params"
 METRICS_JSON = "metrics.json"
@@ -93,9 +99,10 @@ def load_reward_model(path: str | os.PathLike[str], hand: RewardFnLike | None = 
         meta = json.loads(mpath.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RewardModelError(f"{mpath}: not valid JSON ({e}); the file is corrupt") from None
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        got = meta.get("format_version") if isinstance(meta, dict) else meta
-        raise RewardModelError(f"{mpath}: expected format_version {FORMAT_VERSION}, got {got!r}")
+    version = meta.get("format_version") if isinstance(meta, dict) else meta
+    if version not in READABLE_VERSIONS:
+        raise RewardModelError(f"{mpath}: expected format_version in {READABLE_VERSIONS}, "
+                               f"got {version!r}")
     try:
         cfg = RewardModelConfig.from_json(meta["model"])
         d, a = int(meta["obs_size"]), int(meta["action_size"])
@@ -112,7 +119,8 @@ def load_reward_model(path: str | os.PathLike[str], hand: RewardFnLike | None = 
     if not ppath.is_dir():
         raise RewardModelError(f"{ppath}: missing; the checkpoint is incomplete")
     want = reward.init_params()
-    expect = {"mlp": want.mlp, "norm": want.norm.to_dict()}
+    norm_tree = want.norm.to_dict() if version == FORMAT_VERSION else _v2_norm_tree(d, a, cfg)
+    expect = {"mlp": want.mlp, "norm": norm_tree}
     ckpt = ocp.StandardCheckpointer()
     try:
         saved = _saved_shapes(ckpt, ppath)
@@ -132,8 +140,29 @@ def load_reward_model(path: str | os.PathLike[str], hand: RewardFnLike | None = 
     # Through numpy: orbax returns arrays *committed* to a device, and committed-ness is
     # part of jit's cache key, so those would compile the env step a second time.
     got = jax.tree.map(lambda x: jnp.asarray(np.asarray(x), jnp.float32), raw)
-    params = reward.make_params(got["mlp"], NormStats(**got["norm"]))
+    norm = got["norm"] if version == FORMAT_VERSION else _norm_from_v2(got["norm"], cfg)
+    params = reward.make_params(got["mlp"], NormStats(**norm))
     return reward, params
+
+
+def _v2_norm_tree(obs_size: int, action_size: int, cfg: RewardModelConfig) -> dict[str, Any]:
+    """Format 2's normaliser layout (shapes only matter): per-input pairs, score, output."""
+    sizes = {"obs": obs_size, "action": action_size, "dobs": obs_size}
+    tree = {k: np.zeros((sizes[g],), np.float32) for g, ks in _V2_NORM.items() for k in ks}
+    tree.update(score_mean=np.zeros((cfg.ensemble,), np.float32),
+                score_std=np.zeros((cfg.ensemble,), np.float32),
+                out_shift=np.zeros((), np.float32), out_scale=np.zeros((), np.float32))
+    return tree
+
+
+def _norm_from_v2(old: dict[str, Any], cfg: RewardModelConfig) -> dict[str, Any]:
+    """Format 2's per-input statistics as format 3's one normaliser, in the inputs' order
+    (its inputs are always obs, action[, dobs]: the same standardisation, element for
+    element)."""
+    new = {k: v for k, v in old.items() if k.startswith(("score_", "out_"))}
+    for i, part in enumerate(("mean", "std")):
+        new[f"in_{part}"] = jnp.concatenate([old[_V2_NORM[g][i]] for g in cfg.inputs])
+    return new
 
 
 def _saved_shapes(ckpt: Any, path: Path) -> Any:
