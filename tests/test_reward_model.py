@@ -452,17 +452,19 @@ def test_each_option_trains_and_round_trips(tmp_path, data, option) -> None:
 def test_segment_model_beats_the_mean_on_a_final_step_preference() -> None:
     """A rater who judges only how an episode ends (the last step's progress: no mean of
     per-step scores can single it out): the segment model's weights find the end."""
-    d = synthetic_preferences(600, horizon=T, obs_size=OBS, seed=4, tie_fraction=0.0,
+    d = synthetic_preferences(1300, horizon=T, obs_size=OBS, seed=0, tie_fraction=0.0,
                               judge="last_step", beta=8.0)
-    data = {"obs": d.obs, "actions": d.actions, "ids": d.traj_ids, "labels": d.labels[:300],
-            "test": d.labels[300:], "oracle": d.true_return}
+    data = {"obs": d.obs, "actions": d.actions, "ids": d.traj_ids, "labels": d.labels[:1000],
+            "test": d.labels[1000:], "oracle": d.true_return}
     acc = {}
     for arch in ("mlp", "segment"):
         model = dataclasses.replace(SMALL["model"], architecture=arch)
         acc[arch] = fit(data, mode="bradley_terry", model=model, learning_rate=3e-3,
                         patience=30).metrics["test_accuracy"]
-    # 300 test pairs: chance 0.5 +- 0.03; the mean MLP stays near 0.65, the ceiling ~0.9.
-    assert acc["segment"] > acc["mlp"] + 0.05, acc
+    # 300 test pairs: chance 0.5 +- 0.03, the raters' ceiling ~0.92. With 1000 pairs
+    # (bench.reward_options_bench, seeds 0-2) the mean MLP reaches ~0.61, the segment
+    # model ~0.88; with 300 pairs the margin shrinks to 0.01-0.09 (docs/REWARD_MODEL.md).
+    assert acc["segment"] > acc["mlp"] + 0.15, acc
 
 
 def test_old_model_file_loads_with_its_old_behaviour() -> None:
