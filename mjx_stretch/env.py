@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Mapping
 from importlib import resources
 from typing import Any
 
@@ -74,6 +75,10 @@ USERDATA: dict[str, tuple[int, int]] = {
     "gripper_hist": (2 * _A + 6, 6),  # gripper at steps t-2 and t-1
 }
 USERDATA_SIZE = sum(n for _, n in USERDATA.values())
+
+# The info key under which a state records its last step's reward inputs (the
+# `RewardContext` and the unstable flag), with ``record_reward_inputs=True``.
+REWARD_INPUTS = "reward_inputs"
 
 
 def _ud(userdata: jax.Array, name: str) -> jax.Array:
@@ -219,8 +224,13 @@ class CupPlacementEnv(Env):
         config: EnvConfig = EnvConfig(),
         reward_fn: RewardFn | None = None,
         reward_params: Any = None,
+        record_reward_inputs: bool = False,
     ) -> None:
         self.config = config
+        # With it, every state's info[REWARD_INPUTS] holds what the last step's reward
+        # read, so a replay buffer can recompute that reward under new params
+        # (`reward_from_inputs`). Off by default: no other program carries the bytes.
+        self.record_reward_inputs = record_reward_inputs
         self.mj_model = load_mj_model(config)
         # This process's own device: under jax.distributed, jax.devices()[0] may belong
         # to another host, and a closed-over array there cannot be compiled here.
@@ -340,8 +350,12 @@ class CupPlacementEnv(Env):
         metrics = self._metrics(
             feats, jp.zeros(()), {k: jp.zeros(()) for k in self._reward_term_names()},
             jp.zeros(()), jp.zeros(()))
+        info = {}
+        if self.record_reward_inputs:  # zeros: no step yet (the structure a step returns)
+            info[REWARD_INPUTS] = {"ctx": dummy_context(OBS_SIZE, self.action_size),
+                                   "unstable": jp.zeros(())}
         return State(pipeline_state=data, obs=obs, reward=jp.zeros(()), done=jp.zeros(()),
-                     metrics=metrics, info={})
+                     metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self.config
@@ -388,16 +402,32 @@ class CupPlacementEnv(Env):
             cup_pos_before=prev.xpos[self._cup_body],
             cup_up_before=prev.xmat[self._cup_body][:, 2],
             gripper_hist=jp.concatenate([hist, grip_before[None]]))
-        reward, terms = self.reward_fn(self._reward_params, ctx)
-        reward = jp.where(unstable, 0.0, jp.nan_to_num(reward, nan=0.0, posinf=0.0,
-                                                       neginf=0.0))
-        terms = {k: jp.where(unstable, 0.0, v) for k, v in terms.items()}
-        done = jp.maximum(state.done, unstable.astype(jp.float32))
+        unstable_f = unstable.astype(jp.float32)
+        reward, terms = self.paid_reward(self._reward_params, ctx, unstable_f)
+        done = jp.maximum(state.done, unstable_f)
         # Keep keys a wrapper added (brax's evaluator adds 'reward'), update ours.
         metrics = {**state.metrics, **self._metrics(
-            feats, unstable.astype(jp.float32), terms, reward, invalid.astype(jp.float32))}
+            feats, unstable_f, terms, reward, invalid.astype(jp.float32))}
+        info = state.info
+        if self.record_reward_inputs:
+            info = {**info, REWARD_INPUTS: {"ctx": ctx, "unstable": unstable_f}}
         return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
-                             metrics=metrics)
+                             metrics=metrics, info=info)
+
+    def paid_reward(self, params: Any, ctx: RewardContext, unstable: jax.Array
+                    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """The reward (and terms) a step pays for ``ctx``: ``reward_fn(params, ctx)``,
+        0 on an unstable step (whose context is the kept, stale state) and never
+        non-finite. The one rule, for the step and for relabelling stored steps."""
+        reward, terms = self.reward_fn(params, ctx)
+        bad = unstable > 0
+        reward = jp.where(bad, 0.0, jp.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0))
+        return reward, {k: jp.where(bad, 0.0, v) for k, v in terms.items()}
+
+    def reward_from_inputs(self, params: Any, inputs: Mapping[str, Any]) -> jax.Array:
+        """The reward of a recorded step (``info[REWARD_INPUTS]``) under ``params``: what
+        the step would have paid had the env been bound to them."""
+        return self.paid_reward(params, inputs["ctx"], inputs["unstable"])[0]
 
     # -- pieces of the step -----------------------------------------------------------
     def _sample_goal(self, key: jax.Array, cup_local: jax.Array) -> jax.Array:

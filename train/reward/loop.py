@@ -145,6 +145,7 @@ def train_reward_model(
     test_labels: Sequence[PreferenceLabel] | None = None,
     oracle_scores: np.ndarray | None = None,
     log: Callable[[str], None] | None = print,
+    warm_start: Any = None,
 ) -> TrainResult:
     """Fit the preference MLP (``config.mode``) and build its ``LearnedReward``.
 
@@ -161,6 +162,8 @@ def train_reward_model(
       oracle_scores: optional ``[N]`` noise-free preference score per trajectory, to
         report the label-noise ceiling (``*_oracle_accuracy``).
       log: progress printer (None for silence).
+      warm_start: MLP params of this architecture (``LearnedRewardParams.mlp``) to start
+        from instead of a fresh init: refits on a growing label set (train.online).
 
     Raises:
       RewardModelError: unusable arrays or labels (missing trajectories, only ties,
@@ -211,7 +214,7 @@ def train_reward_model(
 
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
-    mlp = init_mlp(cfg, d, a_size, k_init)
+    mlp = init_mlp(cfg, d, a_size, k_init) if warm_start is None else warm_start
     optimizer = optax.adamw(config.learning_rate, weight_decay=config.weight_decay,
                             mask=_kernel_mask)
     opt_state = optimizer.init(mlp)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.training import types as brax_types
 from jax.flatten_util import ravel_pytree
 
@@ -65,6 +66,32 @@ class EnvMajorReplay:
             position=(state.position + 1) % self.rows,
             size=jnp.minimum(state.size + 1, self.rows),
         )
+
+    def relabel(self, state: ReplayState, reward_of: Callable[[Transition], jax.Array]
+                ) -> ReplayState:
+        """Every stored transition's reward replaced by ``reward_of(transition)`` (one
+        unbatched transition in, a scalar out; its extras hold what it needs).
+
+        Only the reward column is written; rows not yet filled stay as they are.  Rows
+        are mapped one at a time (all envs of a row together) so the temporaries are
+        one row of the buffer, not a second buffer.
+        """
+        col = self._reward_column()
+
+        def one_row(row: jax.Array) -> jax.Array:
+            return jax.vmap(lambda flat: reward_of(self.unravel(flat)))(row)
+
+        new = jax.lax.map(one_row, state.data).astype(jnp.float32)  # [rows, num_envs]
+        filled = (jnp.arange(self.rows) < state.size)[:, None]
+        data = state.data.at[:, :, col].set(jnp.where(filled, new, state.data[:, :, col]))
+        return state.replace(data=data)
+
+    def _reward_column(self) -> int:
+        """Index of ``reward`` in a flattened transition (from the unravel's layout)."""
+        with jax.ensure_compile_time_eval():  # concrete even while a caller traces
+            zeros = self.unravel(jnp.zeros((self.width,), jnp.float32))
+            marked = zeros._replace(reward=jnp.ones((), jnp.float32))
+            return int(np.argmax(np.asarray(ravel_pytree(marked)[0])))
 
     def sample(self, state: ReplayState, key: jax.Array) -> Transition:
         """``updates`` minibatches of ``batch_size``: leaves ``[updates, batch, ...]``."""

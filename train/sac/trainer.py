@@ -93,6 +93,10 @@ class Trainer:
     evaluate: Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
     state_sharding: Any
     abstract_state: RunState  # shapes, dtypes and shardings of a run's state
+    # (state, reward_params) -> state with every stored reward recomputed; None unless
+    # make_trainer was given a relabel function (see `EnvMajorReplay.relabel`).
+    relabel: Callable[[RunState, PyTree], RunState] | None = None
+    replay: EnvMajorReplay | None = None  # the buffer's layout (to read stored transitions)
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -178,26 +182,31 @@ def _available_bytes(device: Any) -> int | None:
         return None
 
 
-def estimate_memory(env: Any, config: SACConfig) -> dict[str, int]:
-    """A lower bound, in bytes, on what a run holds at once: the replay buffer, the
-    env batch (twice: a step's input and output) and the evaluation batch.  Networks,
-    optimiser state and XLA's temporaries come on top."""
+def estimate_memory(env: Any, config: SACConfig,
+                    replay_extras: tuple[str, ...] = ()) -> dict[str, int]:
+    """A lower bound, in bytes, on what a run holds at once: the replay buffer (with
+    the ``replay_extras`` info fields each transition keeps), the env batch (twice: a
+    step's input and output) and the evaluation batch.  Networks, optimiser state and
+    XLA's temporaries come on top."""
     obs, act = int(env.observation_size), int(env.action_size)
-    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(
-        jax.eval_shape(env.reset, jax.random.PRNGKey(0))))
+    reset = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(reset))
+    extra = sum(int(np.prod(x.shape)) for k in replay_extras
+                for x in jax.tree.leaves(reset.info[k]))
     rows = config.max_replay_size // max(config.num_envs, 1)
-    out = {"replay": rows * config.num_envs * (2 * obs + act + 4) * 4,
+    out = {"replay": rows * config.num_envs * (2 * obs + act + 4 + extra) * 4,
            "env_states": 2 * config.num_envs * per_env,
            "eval_states": config.eval_episodes * per_env}
     out["total"] = sum(out.values())
     return out
 
 
-def check_memory(env: Any, config: SACConfig, devices: Any = None) -> None:
+def check_memory(env: Any, config: SACConfig, devices: Any = None,
+                 replay_extras: tuple[str, ...] = ()) -> None:
     """Refuse (`TooLargeError`, with the estimate) a run whose arrays alone exceed the
     memory there is: otherwise it compiles for minutes and dies in an allocator."""
     devices = list(jax.devices() if devices is None else devices)
-    est = estimate_memory(env, config)
+    est = estimate_memory(env, config, replay_extras)
     on_host = devices[0].platform == "cpu"
     need = est["total"] if on_host else est["total"] / len(devices)
     have = _available_bytes(devices[0])
@@ -211,11 +220,17 @@ def check_memory(env: Any, config: SACConfig, devices: Any = None) -> None:
             "or eval_episodes")
 
 
-def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
+def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
+                 replay_extras: tuple[str, ...] = (),
+                 relabel_fn: Callable[[PyTree, Any], jax.Array] | None = None) -> Trainer:
     """Build the jitted init/epoch/eval functions of SAC on ``env``.
 
     ``env`` is any unbatched brax ``Env``; it is wrapped here with brax's training
-    wrappers (vmap, episode length, auto-reset).
+    wrappers (vmap, episode length, auto-reset).  ``replay_extras`` names fields of
+    the env state's ``info`` that every stored transition keeps (under
+    ``extras['state_extras']``); with ``relabel_fn(reward_params, extras) -> reward``
+    (one transition's) the trainer gets a ``relabel`` program that recomputes every
+    stored reward, so a changed reward applies to the old experience too.
     """
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("data",))
@@ -223,7 +238,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         config, episode_length=ro.resolve_episode_length(env, config.episode_length)
     )
     config.validate(len(devices))
-    check_memory(env, config, devices)
+    check_memory(env, config, devices, replay_extras)
     obs_size, act_size = env.observation_size, env.action_size
     if not isinstance(obs_size, int):
         raise NotImplementedError("SAC here needs a flat observation vector")
@@ -245,11 +260,14 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=None)
 
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
+    reset_info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
     dummy = Transition(
         observation=zeros_obs, action=jnp.zeros((act_size,), jnp.float32),
         reward=jnp.zeros((), jnp.float32), discount=jnp.zeros((), jnp.float32),
         next_observation=zeros_obs,
-        extras={"state_extras": {"truncation": jnp.zeros((), jnp.float32)}, "policy_extras": {}},
+        extras={"state_extras": {"truncation": jnp.zeros((), jnp.float32), **{
+            k: jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), reset_info[k])
+            for k in replay_extras}}, "policy_extras": {}},
     )
     flat_dummy, unravel = ravel_pytree(dummy)
     replay = EnvMajorReplay(
@@ -315,7 +333,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         key, k_act, k_sample, k_sgd = jax.random.split(state.key, 4)
         policy = make_policy((ts.normalizer, ts.policy_params), deterministic=False)
         env_state, tr = acting.actor_step(env, state.env_state, policy, k_act,
-                                          extra_fields=("truncation",))
+                                          extra_fields=("truncation", *replay_extras))
         env_state = shard_envs(env_state)
         tr = tr._replace(reward=tr.reward.astype(jnp.float32),
                          discount=tr.discount.astype(jnp.float32))
@@ -404,6 +422,13 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     )
     rollout = ro.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
                               config.deterministic_eval, mesh=mesh)
+
+    def relabel(state: RunState, reward_params: PyTree) -> RunState:
+        assert relabel_fn is not None
+        buf = replay.relabel(state.replay, lambda tr: relabel_fn(
+            reward_params, tr.extras["state_extras"]))
+        return state.replace(replay=buf)
+
     return Trainer(
         env=env, config=config, mesh=mesh, networks=networks, policy_fn=policy_fn,
         steps_per_epoch=epoch_steps,
@@ -416,6 +441,10 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         abstract_state=jax.tree.map(
             lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
             abstract, state_sharding),
+        relabel=None if relabel_fn is None else jax.jit(
+            relabel, in_shardings=(state_sharding, replicated), out_shardings=state_sharding,
+            donate_argnums=(0,)),
+        replay=replay,
     )
 
 
