@@ -33,7 +33,8 @@ class OnlineConfig:
     ``query_episodes`` episodes of the current policy, asks about the pairs ``selection``
     picks from ``candidates`` random pairs of them, refits the reward warm-started on
     every label so far, relabels the replay buffer, and goes on. Round 0 runs before
-    the first SAC step, on the initial policy, so the reward is never untrained data.
+    the first SAC step, on the initial policy, so the first epoch already trains on a
+    fitted reward (if round 0 brings enough strict pairs to fit one).
     """
 
     out: str = ""  # run directory; default runs/online-<selection>-<time>

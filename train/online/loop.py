@@ -150,8 +150,8 @@ def ask_people(round_dir: Path, pairs: Sequence[Pair], cfg: OnlineConfig,
     """Wait (at most ``people_wait_s``) until every pair of the round has an answer in
     the labelling page's store (``<round>/people/labels``); return what arrived."""
     store = round_dir / "people" / "labels"
-    log(f"online: round waiting for people: python -m train.videos --dataset={round_dir} && "
-        f"python -m train.labelling --dataset={round_dir}")
+    log(f"online: round waiting for people: python -m train.videos --dataset={round_dir} "
+        f"--pairs=false && python -m train.labelling --dataset={round_dir}")
     wanted = {p.pair_id for p in pairs}
     deadline = time.monotonic() + cfg.people_wait_s
     while True:
