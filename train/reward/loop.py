@@ -151,6 +151,7 @@ def train_reward_model(
     oracle_scores: np.ndarray | None = None,
     log: Callable[[str], None] | None = print,
     arrays: Mapping[str, np.ndarray] | None = None,
+    warm_start: Any = None,
 ) -> TrainResult:
     """Fit the preference MLP (``config.mode``) and build its ``LearnedReward``.
 
@@ -169,6 +170,8 @@ def train_reward_model(
       log: progress printer (None for silence).
       arrays: the dataset's other arrays (``cup_pos``, ``gripper_pos``, ... in the
         dataset layout), read where ``config.model.inputs`` need them (``INPUT_ARRAYS``).
+      warm_start: MLP params of this architecture (``LearnedRewardParams.mlp``) to start
+        from instead of a fresh init: refits on a growing label set (train.online).
 
     Raises:
       RewardModelError: unusable arrays or labels (missing trajectories, only ties,
@@ -220,7 +223,7 @@ def train_reward_model(
 
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
-    mlp = init_mlp(cfg, d, a_size, k_init)
+    mlp = init_mlp(cfg, d, a_size, k_init) if warm_start is None else warm_start
     optimizer = optax.adamw(config.learning_rate, weight_decay=config.weight_decay,
                             mask=_kernel_mask)
     opt_state = optimizer.init(mlp)
