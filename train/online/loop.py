@@ -57,6 +57,7 @@ from models.reward_model import (
     LearnedRewardParams,
     RewardModelError,
     member_trajectory_logits,
+    trajectory_features,
 )
 from train import collect
 from train.dataset import Pair, make_dataset, pair_id, save_dataset, save_pairs, traj_id
@@ -173,6 +174,11 @@ def _agreement(logits: np.ndarray, truth: np.ndarray) -> float | None:
     return float(credit[keep].mean())
 
 
+def _reward_arrays(eps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The episodes' arrays a reward model may read (dataset layout): the float arrays."""
+    return {k: v for k, v in eps.items() if np.asarray(v).dtype.kind == "f"}
+
+
 def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineResult:
     """Run online preference learning as configured; writes everything under ``out``."""
     t_start = time.perf_counter()
@@ -189,8 +195,10 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
                                p, extras[REWARD_INPUTS]))
     compile_s = trainer.precompile(params)
     query_rollout = collect.make_rollout(env, trainer.policy_fn, sac_deterministic=False)
-    logits_fn = jax.jit(lambda mlp, norm, obs, act: member_trajectory_logits(
-        cfg.reward.model, mlp, norm, obs, act))
+    model_cfg = cfg.reward.model
+    logits_fn = jax.jit(lambda mlp, norm, arrs: member_trajectory_logits(
+        model_cfg, mlp, norm, trajectory_features(model_cfg, arrs["obs"], arrs["actions"],
+                                                  arrs)))
     key = jax.random.PRNGKey(sac_cfg.seed)
     init_fn, _ = trainer.compiled("init", key, params)
     state = init_fn(key, params)
@@ -209,7 +217,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
         eps = rollout_episodes(query_rollout, seeds, policy_params(state))
         t_roll = time.perf_counter() - t0
         cand = q.candidate_pairs(cfg.query_episodes, cfg.candidates, rng)
-        member = np.asarray(logits_fn(params.mlp, params.norm, eps["obs"], eps["actions"]))
+        member = np.asarray(logits_fn(params.mlp, params.norm, _reward_arrays(eps)))
         chosen, score = q.select(cfg.selection, q.pair_probabilities(member, cand), n_ask, rng)
         picked = cand[chosen]
         rows = list(dict.fromkeys(int(r) for r in picked.ravel()))  # first-seen order
@@ -246,7 +254,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
             last_fit = train_reward_model(
                 all_arrays["obs"], all_arrays["actions"], data.ids, data.labels, cfg.reward,
                 hand=reward.hand, hand_stats=hand_step_stats(all_arrays), log=None,
-                warm_start=params.mlp)
+                arrays=all_arrays, warm_start=params.mlp)
             params = reward.make_params(last_fit.params.mlp, last_fit.params.norm)
         except RewardModelError as e:  # too few strict pairs yet: keep the last reward
             fit_note = f"kept the previous reward: {e}"
@@ -309,7 +317,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     fin = {k: np.concatenate([p[k] for p in parts])[:cfg.final_episodes] for k in parts[0]}
     truth = score_arrays(fin, [traj_id(i) for i in range(len(fin["obs"]))], ScoreConfig(),
                          cfg.env.control_dt).total
-    learned = np.asarray(jax.jit(reward.trajectory_logits)(params, fin["obs"], fin["actions"]))
+    learned = np.asarray(jax.jit(reward.trajectory_logits)(params, fin["obs"], fin["actions"],
+                                                           _reward_arrays(fin)))
     final_eval = trainer.evaluation(policy_params(state), params, sac_cfg.eval_episodes,
                                     seed=sac_cfg.seed * 100_003 + 1)
     summary = {
