@@ -145,6 +145,12 @@ class EnvConfig:
     max_qvel: float = 50.0
     max_abs_qpos: float = 20.0
     reward: HandCodedRewardConfig = HandCodedRewardConfig()
+    # MJX backend: "jax" (any device) or "warp" (MuJoCo Warp; CUDA GPU, needs warp-lang).
+    impl: str = "jax"
+    # Warp only (0 = mujoco_warp's default): contact capacity summed over every env of
+    # the batch (Warp's contact buffer has no env axis), constraint rows per env.
+    warp_naconmax: int = 0
+    warp_njmax: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_length, int) or self.episode_length <= 0:
@@ -175,6 +181,12 @@ class EnvConfig:
             raise ValueError("EnvConfig.lift_init_range must lie within the lift's 0..1.10 m")
         if not (0.0 <= self.arm_init_range[0] and self.arm_init_range[1] <= 0.52):
             raise ValueError("EnvConfig.arm_init_range must lie within the arm's 0..0.52 m")
+        if self.impl not in ("jax", "warp"):
+            raise ValueError(f"EnvConfig.impl must be 'jax' or 'warp', got {self.impl!r}")
+        for name in ("warp_naconmax", "warp_njmax"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"EnvConfig.{name} must be an int >= 0, got {v!r}")
 
     @property
     def n_substeps(self) -> int:
@@ -224,7 +236,8 @@ class CupPlacementEnv(Env):
         self.mj_model = load_mj_model(config)
         # This process's own device: under jax.distributed, jax.devices()[0] may belong
         # to another host, and a closed-over array there cannot be compiled here.
-        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0],
+                                       impl=config.impl)
         self.reward_fn: RewardFn = reward_fn if reward_fn is not None else HandCodedReward(
             config.reward)
         self._reward_params = (self.reward_fn.init_params() if reward_params is None
@@ -317,7 +330,7 @@ class CupPlacementEnv(Env):
         arm = u(keys[7], cfg.arm_init_range)
         finger = jp.float32(0.04)
 
-        data = mjx.make_data(self.mjx_model)
+        data = self._make_data()
         robot = jp.stack([base_xy[0], base_xy[1], base_yaw, lift, arm, jp.float32(0.0),
                           finger, finger])
         qpos = data.qpos.at[self._robot_q].set(robot)
@@ -372,7 +385,8 @@ class CupPlacementEnv(Env):
 
         unstable = self._is_unstable(data) | invalid
         # Keep the last finite state: no NaN ever reaches an observation or a learner.
-        data = jax.tree.map(lambda new, old: jp.where(unstable, old, new), data, prev)
+        # (Data.where: Warp's shared contact buffer is not per env and must not be mixed.)
+        data = data.where(unstable, prev)
         obs = self._observation(data)
         feats = self._physics_features(data)
         ud = prev.userdata
@@ -400,6 +414,15 @@ class CupPlacementEnv(Env):
                              metrics=metrics)
 
     # -- pieces of the step -----------------------------------------------------------
+    def _make_data(self) -> mjx.Data:
+        """A fresh ``Data`` for the configured backend (Warp builds it from the MjModel,
+        with the contact and constraint capacities of `EnvConfig`)."""
+        cfg = self.config
+        if cfg.impl == "jax":
+            return mjx.make_data(self.mjx_model)
+        return mjx.make_data(self.mj_model, impl="warp", naconmax=cfg.warp_naconmax or None,
+                             njmax=cfg.warp_njmax or None)
+
     def _sample_goal(self, key: jax.Array, cup_local: jax.Array) -> jax.Array:
         """A goal at the configured distance from the cup, inside the workspace bounds.
 

@@ -290,6 +290,30 @@ def test_bad_configuration_refused(env):
         make_rollout_fn(env, lambda s, k: jp.zeros(6), 0)(jax.random.PRNGKey(0))
 
 
+def test_backend_option_checked():
+    """The MJX backend is "jax" or "warp"; Warp's capacities are whole numbers >= 0;
+    the command line reaches the option."""
+    with pytest.raises(ValueError, match="impl must be 'jax' or 'warp'"):
+        EnvConfig(impl="cuda")
+    with pytest.raises(ValueError, match="warp_naconmax"):
+        EnvConfig(warp_naconmax=-1)
+    with pytest.raises(ValueError, match="warp_njmax"):
+        EnvConfig(warp_njmax=2.5)
+    assert override(EnvConfig(), {"impl": "warp", "warp_naconmax": "4096"}) == EnvConfig(
+        impl="warp", warp_naconmax=4096)
+
+
+def test_warp_backend_needs_warp_lang():
+    """Without warp-lang, asking for the Warp backend fails when the env is built, with
+    MJX's reason, rather than falling back to JAX unnoticed."""
+    from mujoco.mjx import warp as mjxw
+
+    if mjxw.WARP_INSTALLED:
+        pytest.skip("warp-lang is installed here")
+    with pytest.raises(RuntimeError, match="warp-lang is not installed"):
+        CupPlacementEnv(EnvConfig(impl="warp"))
+
+
 def test_fresh_cups_stay_on_the_floor(env):
     """Regression: MJX's plane-cylinder contact launched upright cups at some yaws."""
 
