@@ -37,7 +37,14 @@ class SACConfig:
     min_replay_size: int = 1024  # no SGD until this many transitions are stored
     max_replay_size: int = 100_000
     hidden_sizes: tuple[int, ...] = (256, 256)
+    critic_hidden_sizes: tuple[int, ...] | None = None  # Q MLP widths; None: hidden_sizes
     layer_norm: bool = False  # LayerNorm in policy and Q MLPs (steadier at high replay ratio)
+    # Networks' matmuls and activations: float32, or bfloat16 (weights, Adam state and
+    # the observation normaliser stay float32; the cast is inside each network's apply).
+    network_dtype: str = "float32"
+    # n-step returns: the critic's target sums up to n rewards (cut at an episode's end)
+    # before bootstrapping with discounting**n; 1 is ordinary one-step SAC.
+    n_step: int = 1
     normalize_observations: bool = True
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
@@ -86,9 +93,20 @@ class SACConfig:
                 problems.append(f"{name} must be a positive number (got {v})")
         if not (math.isfinite(self.discounting) and 0.0 < self.discounting <= 1.0):
             problems.append(f"discounting must be in (0, 1] (got {self.discounting})")
-        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
-            problems.append(f"hidden_sizes must be one or more positive widths (got "
-                            f"{tuple(self.hidden_sizes)})")
+        for name in ("hidden_sizes", "critic_hidden_sizes"):
+            sizes = getattr(self, name)
+            if sizes is None and name == "critic_hidden_sizes":
+                continue
+            if not sizes or any(int(h) <= 0 for h in sizes):
+                problems.append(f"{name} must be one or more positive widths (got "
+                                f"{None if sizes is None else tuple(sizes)})")
+        if self.network_dtype not in ("float32", "bfloat16"):
+            problems.append(f"network_dtype must be float32 or bfloat16 (got "
+                            f"{self.network_dtype!r})")
+        rows = self.max_replay_size // max(self.num_envs, 1)
+        if not (isinstance(self.n_step, int) and 1 <= self.n_step <= max(rows, 1)):
+            problems.append(f"n_step must be an int from 1 to the replay's {rows} rows a "
+                            f"env (got {self.n_step!r})")
         if problems:
             raise ValueError("invalid SACConfig: " + "; ".join(problems))
 
@@ -134,4 +152,5 @@ _SCHEDULE_FIELDS = ("num_timesteps", "num_evals", "seed", "checkpoint_every",
                     "keep_checkpoints", "checkpoint_replay")
 
 
-_NETWORK_FIELDS = ("hidden_sizes", "layer_norm", "normalize_observations")
+_NETWORK_FIELDS = ("hidden_sizes", "critic_hidden_sizes", "layer_norm",
+                   "normalize_observations")

@@ -5,6 +5,7 @@ normaliser.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -20,15 +21,45 @@ PolicyFn = Callable[[PyTree, jax.Array, jax.Array, bool], jax.Array]
 
 
 def make_networks(obs_size: int, action_size: int, config: SACConfig) -> sac_networks.SACNetworks:
-    """brax SAC networks (tanh-normal policy, twin Q) for ``config``."""
-    normalize = (
-        running_statistics.normalize if config.normalize_observations else (lambda x, _: x)
-    )
-    return sac_networks.make_sac_networks(
-        obs_size, action_size, preprocess_observations_fn=normalize,
-        hidden_layer_sizes=tuple(config.hidden_sizes),
-        policy_network_layer_norm=config.layer_norm, q_network_layer_norm=config.layer_norm,
-    )
+    """brax SAC networks (tanh-normal policy, twin Q) for ``config``.
+
+    The Q networks take ``critic_hidden_sizes`` when set (wider critics than the
+    policy); with ``network_dtype="bfloat16"`` both networks compute in bfloat16
+    (`_compute_in`).
+    """
+    dtype = jnp.dtype(config.network_dtype)
+    base = (running_statistics.normalize if config.normalize_observations
+            else (lambda x, _: x))
+
+    def normalize(x: jax.Array, params: Any) -> jax.Array:
+        # Normalised in float32 (positions need mm resolution), then cast for the MLP.
+        return base(x, params).astype(dtype)
+
+    def build(sizes: tuple[int, ...]) -> sac_networks.SACNetworks:
+        return sac_networks.make_sac_networks(
+            obs_size, action_size, preprocess_observations_fn=normalize,
+            hidden_layer_sizes=tuple(sizes), policy_network_layer_norm=config.layer_norm,
+            q_network_layer_norm=config.layer_norm)
+
+    nets = build(config.hidden_sizes)
+    if config.critic_hidden_sizes is not None:
+        nets = dataclasses.replace(nets, q_network=build(config.critic_hidden_sizes).q_network)
+    if dtype == jnp.float32:
+        return nets
+    return dataclasses.replace(nets, policy_network=_compute_in(nets.policy_network, dtype),
+                               q_network=_compute_in(nets.q_network, dtype))
+
+
+def _compute_in(net: Any, dtype: Any) -> Any:
+    """``net`` whose apply casts its weights and non-observation inputs (the Q network's
+    actions) to ``dtype`` and its output back to float32: mixed precision with float32
+    master weights, since the cast's gradient is float32 again."""
+    def apply(processor_params: Any, params: Any, obs: jax.Array, *rest: jax.Array):
+        params = jax.tree.map(lambda p: p.astype(dtype), params)
+        out = net.apply(processor_params, params, obs, *(x.astype(dtype) for x in rest))
+        return out.astype(jnp.float32)
+
+    return dataclasses.replace(net, apply=apply)
 
 
 def make_policy_fn(networks: sac_networks.SACNetworks) -> PolicyFn:

@@ -37,6 +37,10 @@ class EnvMajorReplay:
     uniformly from its own rows.  Every env holds the same number of transitions,
     so each sample is still uniform over the buffer, each device only reads its own
     shard, and the draws do not depend on the number of devices.
+
+    With ``n_step > 1`` a sample starts at a row with ``n_step - 1`` newer rows after
+    it and folds them in (`_n_step`): consecutive rows of one env are that env's
+    consecutive steps, so n-step returns need no second buffer.
     """
 
     rows: int
@@ -45,6 +49,8 @@ class EnvMajorReplay:
     batch_size: int
     updates: int
     unravel: Callable[[jax.Array], Transition]
+    n_step: int = 1
+    discounting: float = 1.0  # the per-step discount, for n-step returns
 
     @property
     def groups(self) -> int:
@@ -72,9 +78,46 @@ class EnvMajorReplay:
         per_group_envs = self.num_envs // g
         k = self.batch_size // g
         k_t, k_e = jax.random.split(key)
-        rows = jax.random.randint(k_t, (g, self.updates, k), 0, jnp.maximum(state.size, 1))
         envs = jax.random.randint(k_e, (g, self.updates, k), 0, per_group_envs)
         grouped = state.data.reshape(self.rows, g, per_group_envs, self.width)
-        picked = jax.vmap(lambda d, t, e: d[t, e], in_axes=(1, 0, 0))(grouped, rows, envs)
-        flat = jnp.swapaxes(picked, 0, 1).reshape(self.updates, self.batch_size, self.width)
-        return jax.vmap(jax.vmap(self.unravel))(flat)
+        if self.n_step == 1:
+            rows = jax.random.randint(k_t, (g, self.updates, k), 0, jnp.maximum(state.size, 1))
+            picked = jax.vmap(lambda d, t, e: d[t, e], in_axes=(1, 0, 0))(grouped, rows, envs)
+            flat = jnp.swapaxes(picked, 0, 1).reshape(self.updates, self.batch_size, self.width)
+            return jax.vmap(jax.vmap(self.unravel))(flat)
+        # Start rows: offsets 0 .. size - n from the oldest row, so all n rows are stored.
+        n = self.n_step
+        oldest = (state.position - state.size) % self.rows
+        offset = jax.random.randint(k_t, (g, self.updates, k), 0,
+                                    jnp.maximum(state.size - n + 1, 1))
+        rows = (oldest + offset)[..., None] + jnp.arange(n)  # [g, U, k, n]
+        rows = rows % self.rows
+        picked = jax.vmap(lambda d, t, e: d[t, e[..., None]], in_axes=(1, 0, 0))(
+            grouped, rows, envs)  # [g, U, k, n, width]
+        flat = jnp.swapaxes(picked, 0, 1).reshape(self.updates, self.batch_size, n, self.width)
+        steps = jax.vmap(jax.vmap(jax.vmap(self.unravel)))(flat)
+        return jax.vmap(jax.vmap(lambda tr: _n_step(tr, self.discounting)))(steps)
+
+
+def _n_step(steps: Transition, discounting: float) -> Transition:
+    """One n-step transition from ``n`` consecutive one-step transitions of one env.
+
+    It stops at the first step that ends an episode (terminal: discount 0, or time
+    limit: truncation 1), step m: reward sum_{j<=m} gamma^j r_j, the next observation,
+    truncation of step m, and discount d_m * gamma^m, so the critic's
+    ``reward + discount * gamma * V(next)`` bootstraps with gamma^(m+1).  A truncated
+    step's next observation is already the next episode's (auto-reset); its sample is
+    masked by the critic loss, as a one-step one would be.
+    """
+    n = steps.reward.shape[0]
+    trunc = steps.extras["state_extras"]["truncation"]
+    ends = (steps.discount == 0) | (trunc > 0)
+    # Step j is included while no earlier step ended the episode.
+    ended_before = jnp.concatenate([jnp.zeros((1,), bool), jnp.cumsum(ends[:-1]) > 0])
+    last = jnp.minimum(jnp.argmax(jnp.concatenate([ends[:-1], jnp.ones((1,), bool)])), n - 1)
+    powers = discounting ** jnp.arange(n, dtype=jnp.float32)
+    reward = jnp.sum(jnp.where(ended_before, 0.0, powers * steps.reward))
+    at_last = jax.tree.map(lambda x: x[last], steps)
+    return at_last._replace(
+        observation=steps.observation[0], action=steps.action[0], reward=reward,
+        discount=at_last.discount * powers[last])

@@ -255,6 +255,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
     replay = EnvMajorReplay(
         rows=config.max_replay_size // E, num_envs=E, width=int(flat_dummy.shape[0]),
         batch_size=config.batch_size, updates=config.grad_updates_per_step, unravel=unravel,
+        n_step=config.n_step, discounting=config.discounting,
     )
 
     replicated = NamedSharding(mesh, P())

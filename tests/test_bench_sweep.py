@@ -1,0 +1,69 @@
+"""bench.sac_sweep (time to result of SAC settings) and bench.profile_sac, at toy sizes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench import sac_sweep
+from common import cli
+from train import sac
+
+
+def test_runs_are_parsed_and_bad_ones_refused_up_front():
+    base = sac.tiny_preset()
+    runs = sac_sweep.parse_runs("base; n_step=3:critic_hidden_sizes=32,32 ;brax:num_envs=8",
+                                base)
+    assert [(n, i) for n, i, _ in runs] == [
+        ("base", "ours"), ("n_step=3:critic_hidden_sizes=32,32", "ours"),
+        ("brax:num_envs=8", "brax")]
+    assert runs[0][2] == base and runs[1][2].critic_hidden_sizes == (32, 32)
+    assert runs[2][2].num_envs == 8
+    for bad, match in (("batchsize=8", "unknown option"), ("n_step", "not field=value"),
+                       ("brax:n_step=2", "no n-step"), ("num_envs=3", "divide")):
+        with pytest.raises(cli.ConfigError, match=match):
+            sac_sweep.parse_runs(bad, base)
+
+
+def test_clock_times_targets_and_stops_after_confirming():
+    sweep = sac_sweep.SweepConfig(sac=sac.tiny_preset(), targets=(0.5, 0.9), stop_at=0.9,
+                                  confirm_evals=1)
+    clock = sac_sweep._Clock(sweep, budget_s=1e9)
+    clock.record(10, 0.2, 0.0, {})
+    clock.record(20, 0.6, 0.0, {})
+    assert set(clock.reached) == {"0.50"} and clock.reached["0.50"]["step"] == 20
+    clock.record(30, 0.95, 0.0, {})  # reaches the stop level: one more evaluation
+    assert clock.reached["0.90"]["step"] == 30
+    with pytest.raises(sac_sweep._Stop):
+        clock.record(40, 0.93, 0.0, {})
+    assert clock.stopped == "target"
+    spent = sac_sweep._Clock(sweep, budget_s=0.0)
+    with pytest.raises(sac_sweep._Stop):
+        spent.record(10, 0.1, 0.0, {})
+    assert spent.stopped == "budget"
+
+
+def test_fastest_must_end_at_or_above_the_target():
+    rows = [{"run": "a", "reached": {"0.95": {"wall_s": 10.0}}, "final_success": 0.94},
+            {"run": "b", "reached": {"0.95": {"wall_s": 20.0}}, "final_success": 0.96},
+            {"run": "c", "reached": {}, "final_success": 0.5}]
+    assert sac_sweep.fastest(rows, 0.95)["run"] == "b"
+    assert sac_sweep.fastest(rows[2:], 0.95) is None
+
+
+def test_two_tiny_runs_end_to_end(tmp_path):
+    out = tmp_path / "sweep.json"
+    rows = sac_sweep.main([
+        "--preset=tiny", "--env=toy", "--runs=base;n_step=2:network_dtype=bfloat16",
+        "--budget_s=120", "--eval_episodes=8", "--eval_every_steps=128",
+        "--num_timesteps=512", "--targets=0.0", "--stop_at=0.0", "--confirm_evals=1",
+        f"--out={out}"])
+    assert [r["stopped"] for r in rows] == ["target", "target"], rows
+    saved = json.loads(out.read_text())
+    for row in saved["rows"]:
+        # Reached 0% at its first evaluation, stopped one evaluation later.
+        assert len(row["evals"]) == 2 and row["reached"]["0.00"]["step"] == row["evals"][0]["step"]
+        assert row["compile_s"] > 0 and row["wall_s"] >= row["reached"]["0.00"]["wall_s"]
+        assert row["config"]["eval_episodes"] == 8 and row["config"]["num_evals"] == 4
+    assert saved["rows"][1]["config"]["n_step"] == 2

@@ -1,0 +1,114 @@
+"""The SAC knobs of the scale sweep: n-step returns, wider critics, bfloat16 networks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from train import sac
+from train.sac.networks import make_networks
+from train.sac.replay import EnvMajorReplay, Transition, _n_step
+from train.toy_envs import PointMassEnv
+
+
+def _steps(reward, discount, truncation) -> Transition:
+    """Consecutive one-step transitions of one env; observation t is [t], next [t + 1]."""
+    n = len(reward)
+    t = jnp.arange(n, dtype=jnp.float32)[:, None]
+    return Transition(
+        observation=t, action=t * 10, reward=jnp.array(reward, jnp.float32),
+        discount=jnp.array(discount, jnp.float32), next_observation=t + 1,
+        extras={"state_extras": {"truncation": jnp.array(truncation, jnp.float32)},
+                "policy_extras": {}})
+
+
+def test_n_step_sums_rewards_and_stops_at_an_episode_end():
+    full = _n_step(_steps([1.0, 2.0, 4.0], [1, 1, 1], [0, 0, 0]), 0.5)
+    assert float(full.reward) == 1 + 0.5 * 2 + 0.25 * 4
+    assert float(full.discount) == 0.25  # the critic's gamma makes it gamma**3
+    assert float(full.next_observation[0]) == 3 and float(full.observation[0]) == 0
+    assert float(full.action[0]) == 0
+    # A terminal at step 1: its reward counts, nothing after it; no bootstrap.
+    term = _n_step(_steps([1.0, 2.0, 4.0], [1, 0, 1], [0, 0, 0]), 0.5)
+    assert float(term.reward) == 1 + 0.5 * 2 and float(term.discount) == 0
+    assert float(term.next_observation[0]) == 2
+    # A time limit at step 0: a one-step sample, flagged truncated (masked by the loss).
+    trunc = _n_step(_steps([1.0, 2.0, 4.0], [1, 1, 1], [1, 0, 0]), 0.5)
+    assert float(trunc.reward) == 1 and float(trunc.extras["state_extras"]["truncation"]) == 1
+    assert float(trunc.next_observation[0]) == 1 and float(trunc.discount) == 1
+
+
+@pytest.mark.parametrize("inserts", [3, 9])  # part full; wrapped around the ring
+def test_n_step_samples_read_consecutive_stored_rows_of_one_env(inserts):
+    rows, envs, n = 6, 2, 3
+    proto = _steps([0.0], [1], [0])
+    dummy = jax.tree.map(lambda x: x[0], proto)
+    flat, unravel = ravel_pytree(dummy)
+    replay = EnvMajorReplay(rows=rows, num_envs=envs, width=int(flat.shape[0]), batch_size=8,
+                            updates=3, unravel=unravel, n_step=n, discounting=0.1)
+    state = replay.init()
+    for t in range(inserts):
+        # Observation: the step; action and reward: step + 1000 * env.
+        e = jnp.arange(envs, dtype=jnp.float32)
+        state = replay.insert(state, Transition(
+            observation=jnp.stack([e * 0 + t], -1), action=(e * 1000 + t)[:, None],
+            reward=e * 1000 + t, discount=jnp.ones(envs),
+            next_observation=jnp.stack([e * 0 + t + 1], -1),
+            extras={"state_extras": {"truncation": jnp.zeros(envs)}, "policy_extras": {}}))
+    batch = replay.sample(state, jax.random.PRNGKey(0))
+    oldest = max(0, inserts - rows)
+    starts = np.asarray(batch.observation[..., 0]).ravel()
+    acts = np.asarray(batch.action[..., 0]).ravel()
+    env = np.round((acts - starts) / 1000)
+    # Every sample starts at a stored step with n - 1 stored steps after it...
+    assert starts.min() >= oldest and starts.max() <= inserts - n
+    # ... and folds in exactly that env's next steps.
+    want = sum(0.1 ** j * (env * 1000 + starts + j) for j in range(n))
+    np.testing.assert_allclose(np.asarray(batch.reward).ravel(), want, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(batch.next_observation[..., 0]).ravel(),
+                               starts + n)
+
+
+def test_wider_critic_and_bfloat16_networks():
+    env = PointMassEnv()
+    cfg = dataclasses.replace(sac.tiny_preset(), hidden_sizes=(16, 16),
+                              critic_hidden_sizes=(32, 32, 32))
+    nets = make_networks(env.observation_size, env.action_size, cfg)
+    q = nets.q_network.init(jax.random.PRNGKey(0))
+    p = nets.policy_network.init(jax.random.PRNGKey(1))
+    q_widths = {x.shape[-1] for x in jax.tree.leaves(q) if x.ndim == 2}
+    p_widths = {x.shape[-1] for x in jax.tree.leaves(p) if x.ndim == 2}
+    assert q_widths == {32, 1} and 16 in p_widths and 32 not in p_widths
+    bf = make_networks(env.observation_size, env.action_size,
+                       dataclasses.replace(cfg, network_dtype="bfloat16"))
+    from train.sac.networks import init_normalizer
+
+    norm = init_normalizer(env.observation_size)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (5, env.observation_size))
+    act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(3), (5, env.action_size)))
+    q32 = nets.q_network.apply(norm, q, obs, act)
+    q16 = bf.q_network.apply(norm, q, obs, act)
+    assert q16.dtype == jnp.float32 and q32.dtype == jnp.float32
+    assert not np.array_equal(np.asarray(q16), np.asarray(q32))  # really computed in bf16
+    np.testing.assert_allclose(np.asarray(q16), np.asarray(q32), atol=0.05, rtol=0.05)
+    # Gradients reach the float32 weights as float32.
+    g = jax.grad(lambda w: jnp.sum(bf.q_network.apply(norm, w, obs, act)))(q)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g))
+
+
+def test_knobs_are_validated_and_train_together():
+    base = sac.tiny_preset()
+    for bad, match in (({"n_step": 0}, "n_step"), ({"network_dtype": "float16"}, "network_dtype"),
+                       ({"critic_hidden_sizes": ()}, "critic_hidden_sizes")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(base, **bad).validate()
+    cfg = dataclasses.replace(base, n_step=3, network_dtype="bfloat16",
+                              critic_hidden_sizes=(32, 32), num_timesteps=256)
+    result = sac.train(PointMassEnv(), cfg, verbose=False)
+    last = result.history[-1]
+    assert result.env_steps >= 256 and np.isfinite(last["loss/critic"])
