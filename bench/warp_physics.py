@@ -38,7 +38,7 @@ this model (mjx_stretch/assets/stretch_cup.xml):
   included, which the Warp step refuses ("does not match naconmax"), and
   ``jax.tree.map(where, ...)`` merges (brax's AutoResetWrapper) mix them; MJX says to
   use ``Data.where``.  The env's own guard now uses ``Data.where``; here reset and
-  step are vmapped with per-field axes (`batch_axes`): batched fields on axis 0,
+  step are vmapped with per-field axes (`vmap_states`): batched fields on axis 0,
   ``DATA_NON_VMAP`` ones unbatched.  SAC training through brax's wrappers
   (train/sac) would need the same two changes in its vmap and auto-reset; this
   bench is the env and the scripted controller only.
@@ -95,42 +95,61 @@ def make_env(impl: str, batch: int, bench: WarpBenchConfig, noslip: int = 0) -> 
     return env
 
 
-def batch_axes(tree: Any, impl: str) -> Any:
-    """vmap axes for a tree holding ``mjx.Data``: 0, or None for Warp's fields that have
-    no env axis (``DATA_NON_VMAP``, the shared contact buffer)."""
+def batch_axes(tree: Any, impl: str) -> list[int | None]:
+    """vmap axis of each leaf of a tree holding ``mjx.Data`` (``jax.tree.leaves``
+    order): 0, or None for Warp's fields that have no env axis (``DATA_NON_VMAP``,
+    the shared contact buffer)."""
+    paths = [p for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
     if impl != "warp":
-        return jax.tree.map(lambda _: 0, tree)
+        return [0] * len(paths)
     from mujoco.mjx._src.types import tree_path_to_attr_str
     from mujoco.mjx.warp.types import DATA_NON_VMAP
 
-    def axis(path: Any, _: Any) -> int | None:
-        names = [p.name for p in path if isinstance(p, jax.tree_util.GetAttrKey)]
+    def axis(path: Any) -> int | None:
+        names = [getattr(p, "name", None) for p in path]
         if "pipeline_state" not in names:
             return 0
-        sub = path[[getattr(p, "name", None) for p in path].index("pipeline_state") + 1:]
+        sub = tuple(path[names.index("pipeline_state") + 1:])
         try:
-            return None if tree_path_to_attr_str(tuple(sub)) in DATA_NON_VMAP else 0
+            return None if tree_path_to_attr_str(sub) in DATA_NON_VMAP else 0
         except (AssertionError, NotImplementedError):
             return 0
 
-    return jax.tree_util.tree_map_with_path(axis, tree)
+    return [axis(p) for p in paths]
+
+
+def vmap_states(fn: Any, state: Any, impl: str, returns_state: bool) -> Any:
+    """``vmap(fn)(states, *args)`` with per-leaf axes for the states (`batch_axes`), the
+    other arguments and a non-state result on axis 0.  The states go through as a list
+    of leaves: an axes tree of ints does not rebuild MJX's Data as the same pytree."""
+    treedef = jax.tree.structure(state)
+    axes = batch_axes(state, impl)
+
+    def inner(leaves: list, *args: Any) -> Any:
+        out = fn(jax.tree.unflatten(treedef, leaves), *args)
+        return jax.tree.leaves(out) if returns_state else out
+
+    def call(states: Any, *args: Any) -> Any:
+        out = jax.vmap(inner, in_axes=(axes, *[0] * len(args)),
+                       out_axes=axes if returns_state else 0)(jax.tree.leaves(states), *args)
+        return jax.tree.unflatten(treedef, out) if returns_state else out
+
+    return call
 
 
 def batched_reset(env: CupPlacementEnv, impl: str) -> Any:
-    """``keys -> states`` with Warp's unbatched fields taken once (vmap broadcasts them)."""
+    """``keys -> states`` whose Warp fields without an env axis are unbatched (taken
+    once where vmap broadcast them, as it may)."""
+    single = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+
     def reset(keys: jax.Array) -> Any:
         states = jax.vmap(env.reset)(keys)
-        axes = batch_axes(states, impl)
-        return jax.tree.map(lambda x, a: x if a == 0 else x[0], states, axes,
-                            is_leaf=lambda x: x is None)
+        leaves = [x if a == 0 or x.ndim == one.ndim else x[0] for x, a, one in zip(
+            jax.tree.leaves(states), batch_axes(states, impl), jax.tree.leaves(single),
+            strict=True)]
+        return jax.tree.unflatten(jax.tree.structure(states), leaves)
 
     return reset
-
-
-def batched(fn: Any, state: Any, impl: str, *rest_axes: Any) -> Any:
-    """``vmap(fn)`` over a batch of states with per-field axes, other args on axis 0."""
-    axes = batch_axes(state, impl)
-    return jax.vmap(fn, in_axes=(axes, *rest_axes))
 
 
 def time_steps(env: CupPlacementEnv, impl: str, batch: int, steps: int, seed: int) -> dict:
@@ -139,8 +158,7 @@ def time_steps(env: CupPlacementEnv, impl: str, batch: int, steps: int, seed: in
     def run(key: jax.Array) -> jax.Array:
         k_reset, k_act = jax.random.split(key)
         s = reset(jax.random.split(k_reset, batch))
-        axes = batch_axes(s, impl)
-        step = jax.vmap(env.step, in_axes=(axes, 0), out_axes=axes)
+        step = vmap_states(env.step, s, impl, returns_state=True)
 
         def body(s: Any, k: jax.Array) -> tuple[Any, jax.Array]:
             a = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
@@ -173,17 +191,15 @@ def scripted(env: CupPlacementEnv, impl: str, n: int, seed: int) -> dict:
 
     def run(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         s = reset(jax.random.split(key, n))
-        axes = batch_axes(s, impl)
-        step = jax.vmap(env.step, in_axes=(axes, 0), out_axes=axes)
-        act = jax.vmap(lambda st: ctl.act(st), in_axes=(axes,))
+        step = vmap_states(env.step, s, impl, returns_state=True)
+        act = vmap_states(lambda st: ctl.act(st), s, impl, returns_state=False)
+        cup = vmap_states(lambda st: env.trajectory_features(st)["cup_pos"], s, impl, False)
 
         def body(s: Any, _: Any) -> tuple[Any, None]:
             return step(s, act(s)), None
 
         s, _ = jax.lax.scan(body, s, None, length=T)
-        return (s.metrics["success"], s.metrics["unstable"],
-                jax.vmap(lambda st: env.trajectory_features(st)["cup_pos"],
-                         in_axes=(axes,))(s))
+        return s.metrics["success"], s.metrics["unstable"], cup(s)
 
     t0 = time.perf_counter()
     success, unstable, cup = jax.device_get(jax.jit(run)(jax.random.PRNGKey(seed)))
@@ -213,9 +229,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if bench.out:
             io.write_json(bench.out, result, indent=1)
 
-    variants = [(impl, 0) for impl in bench.impls]
-    if bench.noslip and "warp" in bench.impls:
-        variants.append(("warp", bench.noslip))
+    variants = []
+    for impl in bench.impls:  # noslip right after plain Warp: both are what is new
+        variants.append((impl, 0))
+        if impl == "warp" and bench.noslip:
+            variants.append((impl, bench.noslip))
     print("| backend | batch | compile s | control steps/s | physics steps/s |")
     print("|---|---|---|---|---|", flush=True)
     for impl, noslip in variants:
@@ -243,21 +261,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
             if "error" in s:
                 print(f"# scripted, {name}: error: {s['error']}", flush=True)
             else:
-                ref = result["scripted"].get("jax", {}).get("cup_final")
-                if ref is not None and name != "jax":
-                    d = np.linalg.norm(np.asarray(s["cup_final"]) - np.asarray(ref), axis=-1)
-                    s["cup_final_vs_jax_m"] = {"median": float(np.median(d)),
-                                               "p90": float(np.quantile(d, 0.9)),
-                                               "max": float(d.max())}
                 print(f"# scripted, {name}: {s['success_rate']:.1%} of {n} "
                       f"(95% CI {s['success_ci95'][0]:.1%}-{s['success_ci95'][1]:.1%}), "
-                      f"{s['unstable']} unstable"
-                      + (f"; cups end {s['cup_final_vs_jax_m']['median'] * 1000:.1f} mm "
-                         f"(median) from the JAX backend's" if "cup_final_vs_jax_m" in s
-                         else ""), flush=True)
+                      f"{s['unstable']} unstable", flush=True)
             save()
-    for s in result["scripted"].values():
-        s.pop("cup_final", None)  # per-episode positions: compared above, not kept
+    # Same seeds, so the same starts: where each backend leaves the cups (the JSON keeps
+    # every episode's final cup position, so runs of other calls compare too).
+    ref = result["scripted"].get("jax", {}).get("cup_final")
+    for name, s in result["scripted"].items():
+        if ref is None or name == "jax" or "cup_final" not in s:
+            continue
+        d = np.linalg.norm(np.asarray(s["cup_final"]) - np.asarray(ref), axis=-1)
+        s["cup_final_vs_jax_m"] = {"median": float(np.median(d)),
+                                   "p90": float(np.quantile(d, 0.9)), "max": float(d.max())}
+        print(f"# scripted, {name}: cups end {np.median(d) * 1000:.1f} mm (median), "
+              f"{np.quantile(d, 0.9) * 1000:.1f} mm (p90) from where JAX leaves them",
+              flush=True)
     save()
     return result
 

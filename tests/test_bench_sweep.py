@@ -67,3 +67,50 @@ def test_two_tiny_runs_end_to_end(tmp_path):
         assert row["compile_s"] > 0 and row["wall_s"] >= row["reached"]["0.00"]["wall_s"]
         assert row["config"]["eval_episodes"] == 8 and row["config"]["num_evals"] == 4
     assert saved["rows"][1]["config"]["n_step"] == 2
+
+
+def _inner(x):
+    import jax.numpy as jnp
+
+    return jnp.sin(x)
+
+
+def _outer(x):
+    return _inner(x) * 2
+
+
+def test_hlo_sources_walk_the_whole_stack():
+    import jax
+    import jax.numpy as jnp
+
+    from bench import profile_sac
+
+    text = jax.jit(_outer).lower(jnp.ones(3)).compile().as_text()
+    sines = [v for k, v in profile_sac.hlo_sources(text).items() if v[0].endswith("/sin")]
+    assert sines, "no sine op with metadata"
+    op_name, files = sines[0]
+    # _inner, _outer and this test's own frames: the stack, not only the innermost frame.
+    assert len(files) >= 2 and all(f.endswith("test_bench_sweep.py") for f in files[:2])
+    # A stage is the first pattern anywhere on the stack, in STAGES order.
+    assert profile_sac.stage_of(["flax/linen/linear.py", "brax/training/agents/sac/losses.py",
+                                 "train/sac/trainer.py"]) == "learning (losses, their networks)"
+    assert profile_sac.stage_of(["mujoco/mjx/_src/smooth.py", "brax/envs/wrappers/training.py"]
+                                ) == "physics (MJX)"
+    assert profile_sac.stage_of([]).startswith("other")
+
+
+def test_profile_of_a_tiny_run(tmp_path):
+    from bench import profile_sac
+
+    out = tmp_path / "profile.json"
+    result = profile_sac.main([
+        "--preset=tiny", "--env=toy", "--epochs=1", "--steps_per_epoch=8",
+        "--sac.grad_updates_per_step=2", "--breakdown=false",
+        f"--trace_dir={tmp_path / 'trace'}", f"--out={out}"])
+    costs = result["top_costs"]
+    assert costs["events"] > 0 and costs["rows"]
+    assert abs(sum(s["share"] for s in costs["stages"]) - 1.0) < 1e-6
+    stages = {s["stage"] for s in costs["stages"]}
+    assert {"replay (insert, sample)", "optimiser (Adam)"} <= stages, stages
+    assert "jit_epoch" in {r["program"] for r in costs["rows"]}
+    assert json.loads(out.read_text())["run"]["steps_per_epoch"] == 8
