@@ -112,3 +112,15 @@ def test_knobs_are_validated_and_train_together():
     result = sac.train(PointMassEnv(), cfg, verbose=False)
     last = result.history[-1]
     assert result.env_steps >= 256 and np.isfinite(last["loss/critic"])
+
+
+@pytest.mark.parametrize("n_step,warm", [(1, 4), (3, 2)])
+def test_no_n_step_sgd_before_n_rows_are_stored(n_step, warm):
+    """min_replay_size is met after one row here; n-step SGD waits for n rows."""
+    env = PointMassEnv()
+    cfg = dataclasses.replace(sac.tiny_preset(), num_envs=4, batch_size=4, num_timesteps=16,
+                              num_evals=1, min_replay_size=4, n_step=n_step)
+    trainer = sac.make_trainer(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(0), None)
+    _, m = trainer.epoch(state, None)
+    assert trainer.steps_per_epoch == 4 and int(m["warm_steps"]) == warm

@@ -331,6 +331,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None) -> Trainer:
         # 160 extra copies and selects every step (3% of the GPU preset's throughput
         # on an H100), and computed the cold steps' updates only to drop them.
         warm = buf.size * E >= config.min_replay_size
+        if config.n_step > 1:  # an n-step sample needs n stored rows an env
+            warm = warm & (buf.size >= config.n_step)
 
         def run_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
             batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, minibatch_sh),
