@@ -124,3 +124,19 @@ def test_no_n_step_sgd_before_n_rows_are_stored(n_step, warm):
     state = trainer.init(jax.random.PRNGKey(0), None)
     _, m = trainer.epoch(state, None)
     assert trainer.steps_per_epoch == 4 and int(m["warm_steps"]) == warm
+
+
+def test_fine_tune_source_with_other_critic_width_is_refused(tmp_path):
+    from common import io
+    from train import run_dir as rd
+    from train.sac.checkpoint import _check_init_from
+
+    env = PointMassEnv()
+    source = dataclasses.replace(sac.tiny_preset(), critic_hidden_sizes=None)
+    io.write_json(tmp_path / rd.CONFIG_FILE, {
+        "observation_size": env.observation_size, "action_size": env.action_size,
+        "sac": dataclasses.asdict(source)})
+    _check_init_from(tmp_path, source, env)  # the same networks: fine
+    with pytest.raises(rd.RunDirError, match="critic_hidden_sizes"):
+        _check_init_from(tmp_path, dataclasses.replace(source, critic_hidden_sizes=(32, 32)),
+                         env)

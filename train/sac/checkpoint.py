@@ -80,7 +80,7 @@ def _check_init_from(source: Path, cfg: SACConfig, env: Any) -> None:
     theirs = desc.get("sac", {})
     for f in _NETWORK_FIELDS:
         mine = getattr(cfg, f)
-        other = tuple(theirs.get(f, ())) if isinstance(mine, tuple) else theirs.get(f)
+        other = tuple(theirs.get(f) or ()) if isinstance(mine, tuple) else theirs.get(f)
         if other != mine:
             problems.append(f"sac.{f}: {source} has {theirs.get(f)!r}, this run {mine!r}")
     if problems:
