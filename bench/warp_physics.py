@@ -8,9 +8,11 @@
 Per backend and batch size: control steps/s of the whole env step (random actions,
 ``jit`` of a ``lax.scan``, timed on the second call; compilation reported apart).
 Per backend: the scripted controller's success over ``scripted_episodes`` episodes
-(the correctness check: same seeds, so the same starts, for both backends) and how
-far the cups end from where the JAX backend leaves them.  ``--noslip=N`` adds a
-Warp row with ``opt.noslip_iterations=N`` (see below).
+(the correctness check: same seeds, so the same starts, for both backends), how
+far the cups end from where the JAX backend leaves them, and a cup held in the
+closed gripper through standing, turning in place and turning the wrist (`held`:
+slip from the grasp point, grips still holding).  ``--noslip=N`` adds a Warp row with
+``opt.noslip_iterations=N`` (see below): whether noslip keeps the cup in a turn.
 
 What MJX 3.17's Warp code (mujoco/mjx/warp/, third_party/mujoco_warp/) says about
 this model (mjx_stretch/assets/stretch_cup.xml):
@@ -73,6 +75,9 @@ class WarpBenchConfig:
     steps: int = 50  # control steps per timed scan
     scripted_episodes: int = 1000  # episodes of the scripted controller per backend (0: off)
     noslip: int = 0  # > 0: also a Warp row with opt.noslip_iterations = this
+    held_seeds: int = 64  # held-cup scenario: grips per motion (0: off)
+    held_s: float = 10.0  # seconds of each motion after the grip settles
+    held_motions: tuple[str, ...] = ("still", "turn", "wrist")  # mjx_stretch.fidelity.MOTIONS
     naconmax_per_env: int = 32  # Warp contact capacity per env (times the batch)
     njmax: int = 128  # Warp constraint rows per env
     seed: int = 0
@@ -137,19 +142,23 @@ def vmap_states(fn: Any, state: Any, impl: str, returns_state: bool) -> Any:
     return call
 
 
-def batched_reset(env: CupPlacementEnv, impl: str) -> Any:
-    """``keys -> states`` whose Warp fields without an env axis are unbatched (taken
-    once where vmap broadcast them, as it may)."""
-    single = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+def batched_starts(start: Any, impl: str) -> Any:
+    """``keys -> states`` of ``vmap(start)`` whose Warp fields without an env axis are
+    unbatched (taken once where vmap broadcast them, as it may)."""
+    single = jax.eval_shape(start, jax.random.PRNGKey(0))
 
-    def reset(keys: jax.Array) -> Any:
-        states = jax.vmap(env.reset)(keys)
+    def starts(keys: jax.Array) -> Any:
+        states = jax.vmap(start)(keys)
         leaves = [x if a == 0 or x.ndim == one.ndim else x[0] for x, a, one in zip(
             jax.tree.leaves(states), batch_axes(states, impl), jax.tree.leaves(single),
             strict=True)]
         return jax.tree.unflatten(jax.tree.structure(states), leaves)
 
-    return reset
+    return starts
+
+
+def batched_reset(env: CupPlacementEnv, impl: str) -> Any:
+    return batched_starts(env.reset, impl)
 
 
 def time_steps(env: CupPlacementEnv, impl: str, batch: int, steps: int, seed: int) -> dict:
@@ -211,6 +220,45 @@ def scripted(env: CupPlacementEnv, impl: str, n: int, seed: int) -> dict:
             "wall_s": time.perf_counter() - t0, "cup_final": np.asarray(cup).tolist()}
 
 
+def held(env: CupPlacementEnv, impl: str, seeds: int, hold_s: float,
+         motions: Sequence[str]) -> dict[str, dict]:
+    """A cup held in the closed gripper (`mjx_stretch.fidelity.held_start`) through each
+    motion for ``hold_s`` after the grip settles: how far it slips from the grasp point
+    (the change of their distance, which turning does not change by itself), and how
+    many grips still hold at the end.  Turning is where the JAX backend loses the cup."""
+    from mjx_stretch import fidelity as F
+
+    settle = round(F.GRIP_SETTLE_S / env.config.control_dt)
+    steps = round(hold_s / env.config.control_dt)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    out = {}
+    for motion in motions:
+        acts = jnp.asarray([F.MOTIONS["still"]] * settle + [F.MOTIONS[motion]] * steps,
+                           jnp.float32)
+
+        def run(keys: jax.Array, acts: jax.Array = acts) -> tuple[jax.Array, jax.Array]:
+            s = batched_starts(lambda k: F.held_start(env, k), impl)(keys)
+            step = vmap_states(env.step, s, impl, returns_state=True)
+            feat = vmap_states(lambda st: (
+                env.trajectory_features(st)["cup_pos"]
+                - st.pipeline_state.site_xpos[env._grasp_site], st.metrics["grasped"]),
+                s, impl, returns_state=False)
+
+            def body(s: Any, a: jax.Array) -> tuple[Any, tuple[jax.Array, jax.Array]]:
+                s = step(s, jnp.broadcast_to(a, (seeds, a.shape[0])))
+                return s, feat(s)
+
+            _, (rel, grasped) = jax.lax.scan(body, s, acts)
+            return jnp.linalg.norm(rel, axis=-1), grasped
+
+        dist, grasped = (np.asarray(x) for x in jax.jit(run)(keys))  # [T, seeds]
+        slip = 1000.0 * np.abs(dist[settle:] - dist[settle - 1:settle]).max(0)
+        out[motion] = {"seeds": seeds, "hold_s": hold_s,
+                       "worst_slip_mm": float(slip.max()), "median_slip_mm": float(np.median(slip)),
+                       "holding_at_end": int((grasped[-1] > 0.5).sum())}
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     bench, _ = cli.parse_config(list(sys.argv[1:] if argv is None else argv), PRESETS,
                                 "default")
@@ -223,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print(f"# device: {dev[0].device_kind} ({dev[0].platform})", flush=True)
     rows: list[dict[str, Any]] = []
     result: dict[str, Any] = {"device": dev[0].device_kind, "bench": bench, "rows": rows,
-                              "scripted": {}}
+                              "scripted": {}, "held": {}}
 
     def save() -> None:
         if bench.out:
@@ -264,6 +312,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 print(f"# scripted, {name}: {s['success_rate']:.1%} of {n} "
                       f"(95% CI {s['success_ci95'][0]:.1%}-{s['success_ci95'][1]:.1%}), "
                       f"{s['unstable']} unstable", flush=True)
+            save()
+        if bench.held_seeds:
+            try:
+                h = held(make_env(impl, bench.held_seeds, bench, noslip), impl,
+                         bench.held_seeds, bench.held_s, bench.held_motions)
+            except Exception as e:  # noqa: BLE001
+                h = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
+            result["held"][name] = h
+            for motion, r in h.items():
+                print(f"# held cup, {name}, {motion}: " + (
+                    f"slips {r['worst_slip_mm']:.1f} mm at worst ({r['median_slip_mm']:.1f} "
+                    f"median), {r['holding_at_end']}/{r['seeds']} holding after "
+                    f"{r['hold_s']:.0f} s" if isinstance(r, dict) else f"error: {r}"), flush=True)
             save()
     # Same seeds, so the same starts: where each backend leaves the cups (the JSON keeps
     # every episode's final cup position, so runs of other calls compare too).
