@@ -7,7 +7,7 @@
 #   split -b 36M warp_min.tar.xz .warp/part_       (part_aa here; part_ab, part_ac: call 2)
 # This call keeps part_aa in /tmp/warp_parts/, installs the GPU wheels into /tmp/site,
 # checks the driver, and runs the JAX half of bench.warp_physics (the same machine's
-# baseline; call 2 runs JAX again beside Warp when its time allows).
+# baseline: scripted controller, held cup, env steps/s at 1k-64k envs).
 # Writes to $OUT: warp_jax.json, warp_1.txt.
 set -u
 mkdir -p /tmp/warp_parts

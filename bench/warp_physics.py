@@ -75,6 +75,7 @@ class WarpBenchConfig:
     steps: int = 50  # control steps per timed scan
     scripted_episodes: int = 1000  # episodes of the scripted controller per backend (0: off)
     noslip: int = 0  # > 0: also a Warp row with opt.noslip_iterations = this
+    noslip_batches: tuple[int, ...] = (16384,)  # throughput batches of the noslip row
     held_seeds: int = 64  # held-cup scenario: grips per motion (0: off)
     held_s: float = 10.0  # seconds of each motion after the grip settles
     held_motions: tuple[str, ...] = ("still", "turn", "wrist")  # mjx_stretch.fidelity.MOTIONS
@@ -231,30 +232,33 @@ def held(env: CupPlacementEnv, impl: str, seeds: int, hold_s: float,
     settle = round(F.GRIP_SETTLE_S / env.config.control_dt)
     steps = round(hold_s / env.config.control_dt)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    starts = batched_starts(lambda k: F.held_start(env, k), impl)
+
+    @jax.jit
+    def run(keys: jax.Array, acts: jax.Array) -> tuple[jax.Array, jax.Array]:
+        s = starts(keys)
+        step = vmap_states(env.step, s, impl, returns_state=True)
+        feat = vmap_states(lambda st: (
+            env.trajectory_features(st)["cup_pos"]
+            - st.pipeline_state.site_xpos[env._grasp_site], st.metrics["grasped"]),
+            s, impl, returns_state=False)
+
+        def body(s: Any, a: jax.Array) -> tuple[Any, tuple[jax.Array, jax.Array]]:
+            s = step(s, jnp.broadcast_to(a, (seeds, a.shape[0])))
+            return s, feat(s)
+
+        _, (rel, grasped) = jax.lax.scan(body, s, acts)
+        return jnp.linalg.norm(rel, axis=-1), grasped
+
     out = {}
-    for motion in motions:
+    for motion in motions:  # one program: the motions are data of one shape
         acts = jnp.asarray([F.MOTIONS["still"]] * settle + [F.MOTIONS[motion]] * steps,
                            jnp.float32)
-
-        def run(keys: jax.Array, acts: jax.Array = acts) -> tuple[jax.Array, jax.Array]:
-            s = batched_starts(lambda k: F.held_start(env, k), impl)(keys)
-            step = vmap_states(env.step, s, impl, returns_state=True)
-            feat = vmap_states(lambda st: (
-                env.trajectory_features(st)["cup_pos"]
-                - st.pipeline_state.site_xpos[env._grasp_site], st.metrics["grasped"]),
-                s, impl, returns_state=False)
-
-            def body(s: Any, a: jax.Array) -> tuple[Any, tuple[jax.Array, jax.Array]]:
-                s = step(s, jnp.broadcast_to(a, (seeds, a.shape[0])))
-                return s, feat(s)
-
-            _, (rel, grasped) = jax.lax.scan(body, s, acts)
-            return jnp.linalg.norm(rel, axis=-1), grasped
-
-        dist, grasped = (np.asarray(x) for x in jax.jit(run)(keys))  # [T, seeds]
+        dist, grasped = (np.asarray(x) for x in run(keys, acts))  # [T, seeds]
         slip = 1000.0 * np.abs(dist[settle:] - dist[settle - 1:settle]).max(0)
         out[motion] = {"seeds": seeds, "hold_s": hold_s,
-                       "worst_slip_mm": float(slip.max()), "median_slip_mm": float(np.median(slip)),
+                       "worst_slip_mm": float(slip.max()),
+                       "median_slip_mm": float(np.median(slip)),
                        "holding_at_end": int((grasped[-1] > 0.5).sum())}
     return out
 
@@ -282,23 +286,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
         variants.append((impl, 0))
         if impl == "warp" and bench.noslip:
             variants.append((impl, bench.noslip))
-    print("| backend | batch | compile s | control steps/s | physics steps/s |")
-    print("|---|---|---|---|---|", flush=True)
+    # Per backend: correctness first (scripted, held cup), then speed, so a time limit
+    # that cuts a call takes the largest batches, not the answers.
     for impl, noslip in variants:
         name = impl + (f"+noslip{noslip}" if noslip else "")
-        for b in bench.batches:
-            try:
-                r = time_steps(make_env(impl, b, bench, noslip), impl, b, bench.steps, bench.seed)
-            except Exception as e:  # noqa: BLE001 - a backend that fails is a result here
-                r = {"batch": b, "error": f"{type(e).__name__}: {str(e)[:400]}"}
-                print(f"| {name} | {b:,} | error: {r['error']} |", flush=True)
-                rows.append({"impl": name, **r})
-                save()
-                break  # a larger batch would fail the same way
-            rows.append({"impl": name, **r})
-            print(f"| {name} | {b:,} | {r['compile_s']:.1f} | {r['control_steps_per_s']:,.0f} | "
-                  f"{r['physics_steps_per_s']:,.0f} |", flush=True)
-            save()
         if bench.scripted_episodes:
             n = bench.scripted_episodes
             try:
@@ -325,6 +316,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     f"slips {r['worst_slip_mm']:.1f} mm at worst ({r['median_slip_mm']:.1f} "
                     f"median), {r['holding_at_end']}/{r['seeds']} holding after "
                     f"{r['hold_s']:.0f} s" if isinstance(r, dict) else f"error: {r}"), flush=True)
+            save()
+        for b in (bench.noslip_batches if noslip else bench.batches):
+            try:
+                r = time_steps(make_env(impl, b, bench, noslip), impl, b, bench.steps, bench.seed)
+            except Exception as e:  # noqa: BLE001 - a backend that fails is a result here
+                r = {"batch": b, "error": f"{type(e).__name__}: {str(e)[:400]}"}
+                print(f"# {name}, batch {b:,}: error: {r['error']}", flush=True)
+                rows.append({"impl": name, **r})
+                save()
+                break  # a larger batch would fail the same way
+            rows.append({"impl": name, **r})
+            print(f"# {name}, batch {b:,}: {r['control_steps_per_s']:,.0f} control steps/s "
+                  f"({r['physics_steps_per_s']:,.0f} physics), compile {r['compile_s']:.1f} s",
+                  flush=True)
             save()
     # Same seeds, so the same starts: where each backend leaves the cups (the JSON keeps
     # every episode's final cup position, so runs of other calls compare too).
