@@ -33,6 +33,7 @@ starts only while ``min_run_s`` is left and its budget is cut to what is left.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import sys
 import time
@@ -302,6 +303,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                 continue
             budget = min(budget, left)
         row = run_one(env, name, impl, cfg, sweep, budget)
+        gc.collect()  # the run's replay and states go before the next run allocates its own
         rows.append(row)
         print_row(row, sweep.targets)
         if sweep.out:
