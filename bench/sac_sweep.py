@@ -54,6 +54,12 @@ class SweepConfig:
 
     sac: sac.SACConfig = dataclasses.field(default_factory=sac.gpu_preset)  # base of every run
     env: str = "cup"  # cup | toy
+    # The cup env's MJX backend: jax, or warp (capacity per env of the larger of the
+    # training and evaluation batches; brax's auto-reset leaves Warp's shared contact
+    # buffer alone because its first axis is not the batch's).
+    env_impl: str = "jax"
+    warp_naconmax_per_env: int = 32
+    warp_njmax: int = 128
     # Runs, ";"-separated; each ":"-separated SACConfig overrides, "brax:" first for brax.
     runs: str = ""
     budget_s: float = 240.0  # wall-clock cap per run, compilation included
@@ -279,11 +285,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         if not getattr(sweep, name) > 0:
             raise cli.ConfigError(f"--{name} must be positive")
     runs = parse_runs(sweep.runs, sweep.sac)
+    if sweep.env_impl not in ("jax", "warp") or (sweep.env_impl == "warp" and sweep.env != "cup"):
+        raise cli.ConfigError("--env_impl must be jax, or warp with --env=cup")
     from bench.sac_throughput import make_env
 
     env = make_env(sweep.env)
     dev = jax.devices()
     print(f"# device: {len(dev)} x {dev[0].device_kind} ({dev[0].platform}); env: {sweep.env}; "
+          f"(MJX backend {sweep.env_impl}); "
           f"{len(runs)} runs, {sweep.budget_s:.0f} s each at most; evaluation: "
           f"{sweep.eval_episodes} deterministic episodes every {sweep.eval_every_steps:,} "
           "env steps; times include compilation and evaluations", flush=True)
@@ -302,6 +311,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                 rows.append({"run": name, "impl": impl, "stopped": "skipped"})
                 continue
             budget = min(budget, left)
+        if sweep.env_impl == "warp":  # Warp's contact capacity is fixed per batch size
+            from mjx_stretch.env import CupPlacementEnv, EnvConfig
+
+            most = max(cfg.num_envs, sweep.eval_episodes)
+            env = CupPlacementEnv(EnvConfig(impl="warp",
+                                            warp_naconmax=most * sweep.warp_naconmax_per_env,
+                                            warp_njmax=sweep.warp_njmax))
         row = run_one(env, name, impl, cfg, sweep, budget)
         gc.collect()  # the run's replay and states go before the next run allocates its own
         rows.append(row)

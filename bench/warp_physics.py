@@ -35,15 +35,16 @@ this model (mjx_stretch/assets/stretch_cup.xml):
   ``make_data(impl='warp')`` builds one world from the ``MjModel`` (not the
   ``mjx.Model``).  But Warp's contact buffer and a few more fields
   (``warp.types.DATA_NON_VMAP``) have no env axis: ``naconmax`` is the contact
-  capacity summed over *all* envs of the batch, and those fields must stay
-  unbatched.  Plain ``jax.vmap(env.reset)`` broadcasts every output, contacts
-  included, which the Warp step refuses ("does not match naconmax"), and
-  ``jax.tree.map(where, ...)`` merges (brax's AutoResetWrapper) mix them; MJX says to
-  use ``Data.where``.  The env's own guard now uses ``Data.where``; here reset and
-  step are vmapped with per-field axes (`vmap_states`): batched fields on axis 0,
-  ``DATA_NON_VMAP`` ones unbatched.  SAC training through brax's wrappers
-  (train/sac) would need the same two changes in its vmap and auto-reset; this
-  bench is the env and the scripted controller only.
+  capacity summed over *all* envs of the batch, and those fields stay unbatched: on
+  the CPU (full warp-lang wheel) ``jax.vmap(env.reset)`` and ``jax.vmap(env.step)``
+  trace with them coming out without an env axis.  Merges must leave them alone:
+  MJX's ``Data.where`` does (the env's instability guard uses it), and so does brax
+  0.14.2's AutoResetWrapper, whose ``where_done`` returns the current value of any
+  leaf whose first axis is not the batch's (``naconmax`` never equals the batch with
+  more than one contact an env), so SAC through brax's wrappers may run on Warp as
+  it is (`bench.sac_sweep --env_impl=warp` tries it).  Here reset and step are vmapped
+  with explicit per-leaf axes (`vmap_states`: batched fields on axis 0,
+  ``DATA_NON_VMAP`` ones unbatched), so nothing depends on that.
 - Capacities: ``njmax`` defaults to a guess from ``nv`` (64 rows for this model)
   where the JAX backend's elliptic contacts use 80 rows, so ``--njmax`` is set
   explicitly (128); ``--naconmax_per_env`` (32) times the batch is ``naconmax``
