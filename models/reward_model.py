@@ -92,8 +92,8 @@ class RewardModelConfig:
     sum ``sum_t c_t s_t`` whose weights ``c_t`` come from ``aggregation`` and, with
     ``architecture='segment'``, from a small transformer over the whole segment. Only
     the per-step MLP runs inside the env step. Defaults are the measured best
-    (docs/REWARD_MODEL.md): ReLU, 5 members, mean of steps seeing obs, action and the
-    observation change.
+    (docs/REWARD_MODEL.md): ReLU, 5 members, mean of steps seeing obs, action, the
+    observation change, the previous action and its change, progress and the last step.
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)  # the per-step MLP's hidden layers
@@ -106,9 +106,12 @@ class RewardModelConfig:
     # Bound on the standardised inputs, so states far outside the labelled data (which a
     # policy optimising the learned reward will find) cannot drive extrapolation.
     input_clip: float = 10.0
-    # Feature groups of a step, in this order (INPUTS says what each is); the default
-    # is (o_t, a_t, o_{t+1} - o_t).
-    inputs: tuple[str, ...] = ("obs", "action", "dobs")
+    # Feature groups of a step, in this order (INPUTS says what each is). The default
+    # adds to (o_t, a_t, o_{t+1} - o_t) what a viewer judges and one step cannot show:
+    # the previous action and its change, where the step is in the episode, the last
+    # step (bench.reward_personas: at or above the plain input on every persona).
+    inputs: tuple[str, ...] = ("obs", "action", "dobs", "prev_action", "daction", "progress",
+                               "last")
     # mlp: the trajectory logit is the aggregation of the step scores. segment: a
     # transformer over the segment's steps re-weights them (Preference Transformer).
     architecture: str = "mlp"
