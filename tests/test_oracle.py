@@ -1,0 +1,133 @@
+"""The oracle reward is the raters' score, step for step; WithGold reports gold beside
+the proxy; pools may carry their own score weights."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.rewards import HandCodedReward, context_from_arrays
+from mjx_stretch.rollout import make_rollout_fn
+from mjx_stretch.scripted import ScriptedController
+from train.oracle import OracleReward, WithGold, with_gold
+from train.raters import TERMS, ScoreConfig, score_arrays, step_terms
+
+T = 40
+# Weights unlike the defaults, so a term that ignores its weight shows.
+ODD = ScoreConfig(w_progress=0.7, w_placed=1.3, w_upright=2.0, w_knocked=0.9, w_lying=1.7,
+                  w_dragged=1.1, w_detour=0.3, w_travel=0.6, w_jerk=0.8, w_action_rate=1.9)
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """Scripted pick-and-place with action noise (drag, lift, jerk all occur), run with
+    the oracle as the env's reward; dataset-layout arrays and the env's per-step terms."""
+    cfg = EnvConfig(episode_length=T)
+    env = CupPlacementEnv(cfg, reward_fn=OracleReward(ODD, cfg.control_dt))
+    ctl = ScriptedController(env)
+    tr = jax.tree.map(np.asarray, make_rollout_fn(
+        env, lambda s, k: jp.clip(ctl.act(s) + 0.4 * jax.random.normal(k, (6,)), -1, 1),
+        3)(jax.random.PRNGKey(5)))
+    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
+    arrays = dict(obs=tr["obs"], actions=tr["actions"], cup_pos=f["cup_pos"],
+                  cup_up=f["cup_up"], gripper_pos=f["gripper_pos"], grasped=f["grasped"],
+                  success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    return arrays, tr, float(cfg.control_dt)
+
+
+def _moved(arrays: dict) -> dict:
+    """The rollout with a cup that is dragged towards the goal, lifted, carried back
+    out, knocked over and left lying (and one episode placed): every term occurs."""
+    a = {k: np.array(v) for k, v in arrays.items()}
+    n = a["cup_pos"].shape[0]
+    s = np.linspace(0.0, 1.0, T + 1)
+    start, goal = a["cup_pos"][:, :1], a["goal_pos"][:, None]
+    path = start + (goal - start) * np.minimum(s, 0.6)[None, :, None] * np.array([1, 1, 0])
+    path[:, :, 1] += 0.03 * np.sin(9 * s)[None]  # a wiggle: detour
+    lift = (s > 0.3) & (s < 0.7)
+    path[:, lift, 2] += 0.08
+    a["cup_pos"] = path
+    tip = s > 0.8
+    a["cup_up"][:, tip] = np.array([0.9, 0.0, 0.2]) / np.linalg.norm([0.9, 0.0, 0.2])
+    a["success"] = np.zeros((n, T))
+    a["success"][0, -1] = 1.0
+    return a
+
+
+def test_oracle_terms_equal_the_raters_score_step_for_step(rollout):
+    arrays, tr, dt = rollout
+    # In the env step: the env paid the score's terms of its own trajectory.
+    want = step_terms(arrays, ODD, control_dt=dt)
+    for k in TERMS:
+        np.testing.assert_allclose(tr[f"metrics/reward/{k}"], want[k], atol=2e-5, err_msg=k)
+    # Offline, from stored trajectories in which every term occurs.
+    moved = _moved(arrays)
+    want = step_terms(moved, ODD, control_dt=dt)
+    assert all(np.abs(want[k]).max() > 1e-4 for k in TERMS)
+    reward = OracleReward(ODD, dt)
+    ctx = context_from_arrays(moved)
+    _, got = jax.vmap(jax.vmap(reward, in_axes=(None, 0)), in_axes=(None, 0))(
+        reward.init_params(), ctx)
+    for k in TERMS:
+        np.testing.assert_allclose(np.asarray(got[k]), want[k], atol=2e-5, err_msg=k)
+    total = score_arrays(moved, ["a", "b", "c"], ODD, dt).total
+    np.testing.assert_allclose(sum(np.asarray(got[k]).sum(1) for k in TERMS), total,
+                               atol=1e-4)
+
+
+def test_other_weights_are_data_not_a_new_trace(rollout):
+    arrays, _, dt = rollout
+    reward = OracleReward(ScoreConfig(), dt)
+    ctx = jax.tree.map(lambda x: x[0, 5], context_from_arrays(arrays))
+    traces = []
+
+    @jax.jit
+    def f(p, c):
+        traces.append(1)
+        return reward(p, c)[0]
+
+    f(reward.init_params(), ctx)
+    f(OracleReward(ODD, dt).init_params(), ctx)
+    assert len(traces) == 1
+    # The scale multiplies the step, and the terms with it.
+    r2 = OracleReward(ODD, dt, scale=3.0)
+    a = reward.__class__(ODD, dt)(OracleReward(ODD, dt).init_params(), ctx)[0]
+    b = r2(r2.init_params(), ctx)[0]
+    assert float(b) == pytest.approx(3.0 * float(a), rel=1e-5)
+
+
+def test_with_gold_pays_the_base_and_reports_gold(rollout):
+    arrays, _, dt = rollout
+    base = HandCodedReward()
+    fn, params = with_gold(base, base.init_params(), ODD, dt)
+    ctx = jax.tree.map(lambda x: x[1, 7], context_from_arrays(arrays))
+    r, terms = fn(params, ctx)
+    r_base, base_terms = base(base.init_params(), ctx)
+    g, _ = OracleReward(ODD, dt)(OracleReward(ODD, dt).init_params(), ctx)
+    assert float(r) == pytest.approx(float(r_base))
+    assert float(terms["gold"]) == pytest.approx(float(g))
+    assert set(terms) == set(base_terms) | {"gold"}
+    with pytest.raises(ValueError, match="already reports"):
+        WithGold(fn, fn.gold)(
+            {"base": params, "gold": fn.gold.init_params()}, ctx)
+
+
+def test_score_weights_from_a_pool_file(tmp_path):
+    from train.raters import load_pool_file
+
+    pool_file = tmp_path / "pool.json"
+    pool_file.write_text(json.dumps({"score": {"w_jerk": 1.0, "w_progress": 0.5},
+                                     "raters": "default"}))
+    pool, score = load_pool_file(str(pool_file))
+    assert len(pool) == 10 and score == ScoreConfig(w_jerk=1.0, w_progress=0.5)
+    pool_file.write_text(json.dumps([{"name": "a"}, {"name": "b", "beta": 2.0}]))
+    pool, score = load_pool_file(str(pool_file))
+    assert [r.name for r in pool] == ["a", "b"] and score is None
+    pool_file.write_text(json.dumps({"score": {"w_nonsense": 1.0}, "raters": "default"}))
+    with pytest.raises(ValueError, match="w_nonsense"):
+        load_pool_file(str(pool_file))
