@@ -4,6 +4,7 @@ the proxy; pools may carry their own score weights."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jp
@@ -18,6 +19,7 @@ from train.oracle import OracleReward, WithGold, with_gold
 from train.raters import TERMS, ScoreConfig, score_arrays, step_terms
 
 T = 40
+POOLS = Path(__file__).resolve().parents[1] / "train" / "pools"
 # Weights unlike the defaults, so a term that ignores its weight shows.
 ODD = ScoreConfig(w_progress=0.7, w_placed=1.3, w_upright=2.0, w_knocked=0.9, w_lying=1.7,
                   w_dragged=1.1, w_detour=0.3, w_travel=0.6, w_jerk=0.8, w_action_rate=1.9)
@@ -131,3 +133,46 @@ def test_score_weights_from_a_pool_file(tmp_path):
     pool_file.write_text(json.dumps({"score": {"w_nonsense": 1.0}, "raters": "default"}))
     with pytest.raises(ValueError, match="w_nonsense"):
         load_pool_file(str(pool_file))
+
+
+def test_shipped_pools_load_and_bpref_file_matches_the_function():
+    from train.raters import bpref_pool, load_pool_file
+
+    pool, score = load_pool_file(str(POOLS / "reweighted.json"))
+    d = ScoreConfig()
+    assert score == ScoreConfig(w_dragged=2 * d.w_dragged, w_jerk=2 * d.w_jerk,
+                                w_progress=d.w_progress / 2)
+    assert len(pool) == 10
+    pool, score = load_pool_file(str(POOLS / "bpref.json"))
+    assert score is None and pool == bpref_pool(0.1)
+    assert {r.name for r in pool} == {"oracle", "stoc", "myopic", "skip", "equal", "mistake"}
+
+
+def test_label_sim_labels_with_another_pool_and_its_weights(tmp_path):
+    """The reweighted pool's file reaches the labels: the scores saved as ground truth
+    are the reweighted score's; --score_file beside a weighted pool is refused."""
+    from common.cli import ConfigError
+    from train.dataset import save_dataset, synthetic_dataset
+    from train.label_sim import LabelSimConfig, run
+    from train.raters import score_dataset
+
+    ds = synthetic_dataset(n=20, horizon=12, seed=1)
+    save_dataset(ds, tmp_path / "ds")
+    cfg = LabelSimConfig(dataset=str(tmp_path / "ds"), n_pairs=8,
+                         pool=str(POOLS / "reweighted.json"))
+    summary = run(cfg, log=lambda _: None)
+    truth = json.loads((tmp_path / "ds" / "eval" / "rater_scores.json").read_text())
+    want = score_dataset(ds, ScoreConfig(w_dragged=1.5, w_jerk=1.0, w_progress=0.5))
+    np.testing.assert_allclose([truth["scores"][t] for t in ds.ids], want.total, atol=1e-9)
+    assert summary["score"]["w_jerk"] == 1.0 and summary["n_labels"] == 8
+    weights = tmp_path / "w.json"
+    weights.write_text(json.dumps({"w_jerk": 3.0}))
+    with pytest.raises(ConfigError, match="own score weights"):
+        run(LabelSimConfig(dataset=str(tmp_path / "ds"), n_pairs=8, overwrite=True,
+                           pool=str(POOLS / "reweighted.json"), score_file=str(weights)))
+    run(LabelSimConfig(dataset=str(tmp_path / "ds"), n_pairs=8, overwrite=True, pool="bpref",
+                       score_file=str(weights)), log=lambda _: None)
+    truth = json.loads((tmp_path / "ds" / "eval" / "rater_scores.json").read_text())
+    assert truth["score_config"]["w_jerk"] == 3.0
+    with pytest.raises(ConfigError, match="no such file"):
+        LabelSimConfig(pool="nope.json")

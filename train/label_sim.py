@@ -2,6 +2,8 @@
 
     python -m train.label_sim --dataset=datasets/pref500 --n_pairs=500
     python -m train.label_sim --dataset=datasets/pref50 --n_pairs=50 --labels_per_pair=3
+    python -m train.label_sim --dataset=datasets/pref50 --n_pairs=50 \
+        --pool=train/pools/reweighted.json    # or --pool=bpref, --score_file=w.json
 
 1. Loads and validates the dataset.
 2. Uses its ``pairs.json``, or makes one (random disjoint pairs of all trajectories,
@@ -28,15 +30,14 @@ from train.dataset import DatasetError, load_dataset, load_pairs, save_pairs
 from train.labels import append_records, read_labels
 from train.pairs import random_pairs
 from train.raters import (
-    ORACLE,
-    RaterParams,
+    NAMED_POOLS,
     ScoreConfig,
-    default_pool,
     expected_agreement,
     label_agreement,
     label_pairs,
-    load_pool,
+    load_score,
     pool_to_json,
+    resolve_pool,
     score_dataset,
 )
 
@@ -50,7 +51,10 @@ class LabelSimConfig:
     seed: int = 0               # rater assignment and answer noise
     pair_seed: int = 0          # the pairing, if pairs.json has to be made
     labels_per_pair: int = 1    # distinct raters per pair (the paper: one worker per pair)
-    pool: str = "default"       # "default", "oracle", or a JSON file of RaterParams
+    # "default", "bpref" (one rater per B-Pref teacher), "oracle", or a JSON pool file
+    # (train/pools/: a list of RaterParams, or {"score": {...}, "raters": ...})
+    pool: str = "default"
+    score_file: str = ""        # JSON of ScoreConfig fields; replaces --score.* when set
     out: str = ""               # label file; default <dataset>/labels/sim_s<seed>.jsonl
     overwrite: bool = False
     skip_existing: bool = False # an existing label file is kept (nothing relabelled)
@@ -59,6 +63,10 @@ class LabelSimConfig:
     def __post_init__(self) -> None:
         if self.n_pairs < 1 or self.labels_per_pair < 1:
             raise ConfigError("n_pairs and labels_per_pair must be >= 1")
+        for name in ("score_file",) + (() if self.pool in NAMED_POOLS else ("pool",)):
+            if getattr(self, name) and not Path(getattr(self, name)).is_file():
+                raise ConfigError(f"--{name}={getattr(self, name)}: no such file (pools: "
+                                  f"{', '.join(NAMED_POOLS)} or a JSON file)")
 
 
 PRESETS: dict[str, Callable[[], LabelSimConfig]] = {
@@ -67,12 +75,20 @@ PRESETS: dict[str, Callable[[], LabelSimConfig]] = {
 }
 
 
-def _pool(spec: str, control_dt: float) -> tuple[RaterParams, ...]:
-    if spec == "default":
-        return default_pool(control_dt)
-    if spec == "oracle":
-        return (ORACLE,)
-    return load_pool(spec)
+def pool_and_score(cfg: LabelSimConfig, control_dt: float
+                   ) -> tuple[tuple[Any, ...], ScoreConfig]:
+    """The raters and the score they judge by: ``--score_file`` if given, else the pool
+    file's own score weights, else ``--score.*``. Both a score file and a pool file
+    with its own score is ambiguous and refused."""
+    try:
+        pool, pool_score = resolve_pool(cfg.pool, control_dt)
+        file_score = load_score(cfg.score_file) if cfg.score_file else None
+    except (OSError, ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+    if pool_score is not None and file_score is not None:
+        raise ConfigError(f"--pool={cfg.pool} carries its own score weights; leave "
+                          "--score_file out (or use a pool file without 'score')")
+    return pool, file_score or pool_score or cfg.score
 
 
 def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -95,8 +111,8 @@ def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, An
                           f"{2 * cfg.n_pairs} trajectories")
     pairs = pairs[: cfg.n_pairs]
     dt = float(ds.manifest["env_config"].get("control_dt", cfg.score.control_dt))
-    pool = _pool(cfg.pool, dt)
-    scores = score_dataset(ds, cfg.score)
+    pool, score = pool_and_score(cfg, dt)
+    scores = score_dataset(ds, score)
     labels = label_pairs(scores, pairs, pool, seed=cfg.seed, labels_per_pair=cfg.labels_per_pair)
 
     if out.exists() and not cfg.overwrite:
@@ -115,13 +131,14 @@ def run(cfg: LabelSimConfig, log: Callable[[str], None] = print) -> dict[str, An
         "counts": dict(counts), "agreement_ceiling": ceiling["ceiling"],
         "empirical_agreement": label_agreement(labels, scores),
         "per_rater": ceiling["per_rater"], "pool": pool_to_json(pool),
+        "score": to_dict(score),
         "config": to_dict(cfg),
     }
     eval_dir = root / "eval"
     io.write_json(eval_dir / f"sim_agreement_s{cfg.seed}.json", summary)
     io.write_json(eval_dir / "rater_scores.json", {
         "note": "simulation ground truth: for evaluation only, never for training",
-        "score_config": to_dict(cfg.score), "scores": scores.by_id(),
+        "score_config": to_dict(score), "scores": scores.by_id(),
         "terms": {k: {t: float(x) for t, x in zip(scores.ids, v, strict=True)}
                   for k, v in scores.terms.items()}})
     log(f"label_sim: {len(labels)} labels for {len(pairs)} pairs -> {out}")

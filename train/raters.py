@@ -240,13 +240,83 @@ def pool_from_json(obj: Sequence[Mapping[str, Any]]) -> tuple[RaterParams, ...]:
     return tuple(RaterParams(**dict(r)) for r in obj)
 
 
-def load_pool(path: str) -> tuple[RaterParams, ...]:
-    """Read a pool from a JSON list of RaterParams fields (names must be unique)."""
+def bpref_pool(control_dt: float = 0.1) -> tuple[RaterParams, ...]:
+    """One rater per B-Pref teacher type (Lee et al. 2021, section 4.2), on this score's
+    scale (an episode's score spans about -2..2, a pair typically differs by 0.1-1).
+
+    Oracle (perfectly rational), Stoc (Boltzmann, beta = 10), Myopic (gamma 0.9 per
+    B-Pref step of 0.1 s: about 1 s of memory, converted with ``control_dt``), Skip
+    (skips when both scores are below -1.0), Equal (a tie below a difference of 0.1)
+    and Mistake (eps = 0.1). Humanness noise is the default pool's attentive worker's.
+    """
+    myopic = 0.9 ** (control_dt / 0.1)
+    return (
+        RaterParams("oracle", likert_noise=0.3),
+        RaterParams("stoc", beta=10.0, likert_noise=0.3),
+        RaterParams("myopic", gamma=myopic, likert_noise=0.3),
+        RaterParams("skip", skip_threshold=-1.0, likert_noise=0.3),
+        RaterParams("equal", tie_threshold=0.1, likert_noise=0.3),
+        RaterParams("mistake", eps=0.1, likert_noise=0.3),
+    )
+
+
+NAMED_POOLS = {"default": default_pool, "bpref": bpref_pool,
+               "oracle": lambda control_dt=0.1: (ORACLE,)}
+
+
+def score_from_json(obj: Mapping[str, Any], where: str = "score") -> ScoreConfig:
+    """A ScoreConfig from a dict of some of its fields (the rest keep their defaults)."""
+    names = {f.name for f in dataclasses.fields(ScoreConfig)}
+    unknown = sorted(set(obj) - names)
+    if unknown:
+        raise ValueError(f"{where}: ScoreConfig has no field(s) {', '.join(unknown)}")
+    return ScoreConfig(**{k: float(v) for k, v in obj.items()})
+
+
+def load_score(path: str) -> ScoreConfig:
+    """Score weights from a JSON object of ScoreConfig fields."""
     with open(path, encoding="utf-8") as f:
-        pool = pool_from_json(json.load(f))
-    if len({r.name for r in pool}) != len(pool):
-        raise ValueError(f"{path}: rater names must be unique")
-    return pool
+        return score_from_json(json.load(f), path)
+
+
+def load_pool_file(path: str, control_dt: float = 0.1
+                   ) -> tuple[tuple[RaterParams, ...], ScoreConfig | None]:
+    """A pool and, if the file gives them, the score weights its raters judge by.
+
+    The file is either a JSON list of RaterParams fields (the score stays the caller's)
+    or an object ``{"score": {ScoreConfig fields}, "raters": [...] | "default" |
+    "bpref"}``: a pool whose people value other things (e.g. drag and jerk doubled),
+    so a result can be checked for being tuned to one pool's taste.
+    """
+    with open(path, encoding="utf-8") as f:
+        obj = json.load(f)
+    score = None
+    raters: Any = obj
+    if isinstance(obj, Mapping):
+        unknown = sorted(set(obj) - {"score", "raters", "note"})
+        if unknown or "raters" not in obj:
+            raise ValueError(f"{path}: a pool object has keys raters, score (optional) and "
+                             f"note (optional); got {sorted(obj)}")
+        raters = obj["raters"]
+        if "score" in obj:
+            score = score_from_json(obj["score"], f"{path}: score")
+    if isinstance(raters, str):
+        if raters not in NAMED_POOLS:
+            raise ValueError(f"{path}: raters {raters!r} is not one of {sorted(NAMED_POOLS)}")
+        pool = tuple(NAMED_POOLS[raters](control_dt))
+    else:
+        pool = pool_from_json(raters)
+    if not pool or len({r.name for r in pool}) != len(pool):
+        raise ValueError(f"{path}: a pool needs raters with unique names")
+    return pool, score
+
+
+def resolve_pool(spec: str, control_dt: float = 0.1
+                 ) -> tuple[tuple[RaterParams, ...], ScoreConfig | None]:
+    """A pool by name (`NAMED_POOLS`) or from a JSON file (`load_pool_file`)."""
+    if spec in NAMED_POOLS:
+        return tuple(NAMED_POOLS[spec](control_dt)), None
+    return load_pool_file(spec, control_dt)
 
 
 def discount_weights(horizon: int, gamma: float) -> np.ndarray:
