@@ -559,3 +559,49 @@ def test_epoch_record_is_written_before_its_checkpoint(tmp_path, monkeypatch):
     sac.train(PointMassEnv(), cfg, tmp_path / "run", verbose=False)
     saved = [i for i, (kind, _) in enumerate(order) if kind == "checkpoint"]
     assert saved and all(order[i - 1][0] == "metrics" for i in saved), order
+
+
+# ----------------------------------------------------------------------------------
+# overoptimisation watch
+# ----------------------------------------------------------------------------------
+def test_overoptimisation_detector_reads_slopes_of_the_last_window():
+    from train.sac.loop import overoptimisation
+
+    def hist(proxy, gold):
+        return [{"step": 100 * i, "eval/return": p, "eval/reward/gold": g}
+                for i, (p, g) in enumerate(zip(proxy, gold, strict=True))]
+
+    key = "eval/reward/gold"
+    w = overoptimisation(hist([1, 2, 3, 4], [5, 5, 4, 3]), key)
+    assert w is not None and w["from_step"] == 100 and w["to_step"] == 300
+    assert w["proxy_change"] == 2 and w["gold_change"] == -2
+    assert overoptimisation(hist([1, 2, 3, 4], [1, 2, 3, 4]), key) is None  # both rise
+    assert overoptimisation(hist([4, 3, 2, 1], [4, 3, 2, 1]), key) is None  # both fall
+    assert overoptimisation(hist([1, 2], [2, 1]), key) is None  # fewer than the window
+    assert overoptimisation(hist([1, 2], [2, 1]), key, window=2) is not None
+    # Gold dipped once in the middle but rises over the window: no warning.
+    assert overoptimisation(hist([1, 2, 3], [1, 0.5, 2]), key) is None
+    # Records without gold (a training-only record) are skipped, not read as zero.
+    h = hist([1, 2, 3], [3, 2, 1])
+    h.insert(1, {"step": 150, "eval/return": 9.0})
+    assert overoptimisation(h, key) is not None
+
+
+def test_watch_term_is_logged_plotted_and_must_exist(tiny_run, tmp_path):
+    env, cfg, trainer, _, _ = tiny_run
+    res = sac.train(env, cfg, tmp_path / "watched", trainer=trainer, verbose=False,
+                    watch_term="dist")
+    evals = [r for r in rd.read_metrics(tmp_path / "watched") if "eval/return" in r]
+    assert len(evals) == cfg.num_evals + 1
+    # The watched term's episode sum sits in every evaluation record; on this env the
+    # return is dist + action (+ 0 x success), so the gold is at most the return's size.
+    for r in evals:
+        assert r["eval/reward/dist"] <= 0 and r["eval/reward/dist"] >= r["eval/return"] - 1e-4
+    assert (tmp_path / "watched" / rd.CURVE_FILE).stat().st_size > 0
+    assert all(("warning/overoptimisation" in r) == (
+        sac.overoptimisation(evals[:i + 1], "eval/reward/dist") is not None)
+        for i, r in enumerate(evals))
+    assert res.env_steps > 0
+    with pytest.raises(KeyError, match="no reward term 'eval/reward/nope'"):
+        sac.train(env, cfg, tmp_path / "bad", trainer=trainer, verbose=False,
+                  watch_term="nope")

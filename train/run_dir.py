@@ -270,11 +270,15 @@ def truncate_metrics(run_dir: str | Path, max_step: int) -> list[dict[str, Any]]
     return kept
 
 
-def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Path:
+def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]],
+                watch_key: str | None = None) -> Path:
     """Regenerate reward_curve.png: return vs env steps, success vs wall-clock.
 
-    The left panel is the paper's Fig. 3 (reward curve); the right one is what the
+    The left panel is the paper's Fig. 3 (reward curve); the middle one is what the
     10-minute target is judged on (success rate against time, compilation included).
+    With ``watch_key`` (a gold reward's eval record) a third panel puts the return
+    (the proxy being optimised) and that gold return on twin axes against env steps,
+    with the evaluations flagged ``warning/overoptimisation`` marked.
     """
     import matplotlib
 
@@ -283,7 +287,9 @@ def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Pa
 
     evals = [r for r in records if r.get("eval/return") is not None]
     train = [r for r in records if r.get("train/episode_return") is not None]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    watched = [r for r in evals if watch_key and r.get(watch_key) is not None]
+    fig, axes = plt.subplots(1, 3 if watched else 2, figsize=(16 if watched else 11, 4))
+    ax1, ax2 = axes[0], axes[1]
     if evals:
         ax1.plot([r["step"] for r in evals], [r["eval/return"] for r in evals], "o-",
                  label="eval return")
@@ -307,6 +313,25 @@ def plot_curves(run_dir: str | Path, records: Sequence[Mapping[str, Any]]) -> Pa
     ax2.set_xlabel("wall-clock minutes (incl. compilation)")
     ax2.set_ylabel("success rate")
     ax2.grid(alpha=0.3)
+    if watched:
+        ax3 = axes[2]
+        steps = [r["step"] for r in watched]
+        ax3.plot(steps, [r["eval/return"] for r in watched], "o-", color="tab:blue",
+                 label="proxy: eval return")
+        ax3.set_xlabel("env steps")
+        ax3.set_ylabel("proxy return", color="tab:blue")
+        ax3.grid(alpha=0.3)
+        gold = ax3.twinx()
+        gold.plot(steps, [r[watch_key] for r in watched], "s-", color="tab:orange",
+                  label=f"gold: {watch_key}")
+        flagged = [r for r in watched if r.get("warning/overoptimisation")]
+        if flagged:
+            gold.plot([r["step"] for r in flagged], [r[watch_key] for r in flagged], "x",
+                      color="red", markersize=12, label="proxy up, gold down")
+        gold.set_ylabel("gold return", color="tab:orange")
+        lines = ax3.get_lines() + gold.get_lines()
+        ax3.legend(lines, [ln.get_label() for ln in lines], loc="lower right", fontsize=8)
+        ax3.set_title("overoptimisation watch")
     fig.suptitle(Path(run_dir).name)
     fig.tight_layout()
     out = Path(run_dir) / CURVE_FILE

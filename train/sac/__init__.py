@@ -38,14 +38,15 @@ above it):
 * `train.sac.checkpoint`: what goes into a checkpoint and back, starting from another
   run (`check_source_run`), and `load_policy`.
 * `train.sac.loop`: the host loop over epochs, `train` (`TrainResult`,
-  `NonFiniteError`, `run_description`).
+  `NonFiniteError`, `run_description`), and the overoptimisation watch over its
+  evaluations (`overoptimisation`: proxy return up while a gold term goes down).
 """
 
 from __future__ import annotations
 
 from train.sac.checkpoint import check_source_run, load_policy
 from train.sac.config import PRESETS, SACConfig, cpu_preset, gpu_preset, tiny_preset
-from train.sac.loop import NonFiniteError, TrainResult, run_description, train
+from train.sac.loop import NonFiniteError, TrainResult, overoptimisation, run_description, train
 from train.sac.networks import (
     PolicyFn,
     init_normalizer,
@@ -75,5 +76,5 @@ __all__ = [
     "TrainingState", "RunState", "Trainer", "make_trainer", "TooLargeError", "estimate_memory",
     "check_memory", "steps_per_epoch", "reschedule", "check_trainer_fits", "policy_params",
     "check_source_run", "load_policy",
-    "NonFiniteError", "TrainResult", "run_description", "train",
+    "NonFiniteError", "TrainResult", "run_description", "train", "overoptimisation",
 ]

@@ -8,11 +8,12 @@ import dataclasses
 import hashlib
 import json
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from common import io
 from mjx_stretch import rollout as ro
@@ -77,6 +78,55 @@ def _eval_record(trainer: Trainer, state: RunState, reward_params: PyTree, epoch
     return rec
 
 
+def overoptimisation(history: Sequence[Mapping[str, Any]], gold_key: str,
+                     proxy_key: str = "eval/return", window: int = 3) -> dict[str, Any] | None:
+    """Proxy rising while gold falls over the last ``window`` evaluations (Gao et al.
+    2022), or None. Pure: reads only the eval records that carry both keys.
+
+    "Rising" and "falling" are the signs of least-squares slopes against the step, so
+    one noisy evaluation does not flip the verdict as a first-to-last difference would.
+    """
+    evals = [r for r in history if r.get(proxy_key) is not None and r.get(gold_key) is not None]
+    if window < 2 or len(evals) < window:
+        return None
+    last = evals[-window:]
+    x = np.asarray([float(r.get("step", i)) for i, r in enumerate(last)])
+    x = x - x.mean()
+    if not np.any(x):
+        return None
+    proxy = np.asarray([float(r[proxy_key]) for r in last])
+    gold = np.asarray([float(r[gold_key]) for r in last])
+    slope = lambda y: float(x @ (y - y.mean()) / (x @ x))  # noqa: E731
+    sp, sg = slope(proxy), slope(gold)
+    if not (sp > 0 > sg):
+        return None
+    return {"from_step": int(last[0].get("step", 0)), "to_step": int(last[-1].get("step", 0)),
+            "proxy_change": float(proxy[-1] - proxy[0]), "gold_change": float(gold[-1] - gold[0]),
+            "proxy_slope": sp, "gold_slope": sg, "window": window, "gold_key": gold_key}
+
+
+def _overoptimisation_message(w: Mapping[str, Any]) -> str:
+    return (f"overoptimisation: over the last {w['window']} evaluations (steps "
+            f"{w['from_step']:,}-{w['to_step']:,}) the return rose by {w['proxy_change']:+.3g} "
+            f"while {w['gold_key']} fell by {w['gold_change']:+.3g}")
+
+
+def _watch(record: dict[str, Any], history: Sequence[Mapping[str, Any]],
+           watch_key: str | None, window: int, verbose: bool) -> None:
+    """Add the overoptimisation warning to ``record`` (and print it) when it applies."""
+    if watch_key is None:
+        return
+    if watch_key not in record:
+        terms = sorted(k for k in record if k.startswith("eval/reward/"))
+        raise KeyError(f"watch: the env reports no reward term {watch_key!r} (it reports "
+                       f"{terms})")
+    warn = overoptimisation([*history, record], watch_key, window=window)
+    if warn is not None:
+        record["warning/overoptimisation"] = _overoptimisation_message(warn)
+        if verbose:
+            print(f"[sac] WARNING {record['warning/overoptimisation']}", flush=True)
+
+
 def _epoch_record(m: Mapping[str, Any]) -> dict[str, Any]:
     """Host-side: turn the epoch's reduced arrays into named metrics."""
     rec: dict[str, Any] = {}
@@ -128,6 +178,8 @@ def train(
     extra_config: Mapping[str, Any] | None = None,
     verbose: bool = True,
     init_from: str | Path | None = None,
+    watch_term: str | None = None,
+    watch_window: int = 3,
 ) -> TrainResult:
     """Train SAC on ``env`` (its current reward params) and return the policy.
 
@@ -140,7 +192,12 @@ def train(
     Q functions, alpha and normaliser (fresh optimisers, counters and replay): the
     fine-tuning used by RLHF.  ``progress_fn(step, record)`` is called after every
     epoch (and may raise to stop).  A non-finite loss raises `NonFiniteError` before
-    anything is saved for that epoch.
+    anything is saved for that epoch.  ``watch_term`` names a reward term the env
+    reports but the return does not pay (a gold reward beside a learned proxy): each
+    evaluation's record holds its episode sum (``eval/reward/<term>``), the curve
+    plots it beside the return, and proxy rising while it falls over the last
+    ``watch_window`` evaluations (`overoptimisation`) is printed and recorded as
+    ``warning/overoptimisation``.
     """
     t_start = time.perf_counter()
     trainer = make_trainer(env, config) if trainer is None else reschedule(
@@ -150,6 +207,7 @@ def train(
     if init_from is not None and not resume:
         _check_init_from(Path(init_from), cfg, env)
     reward_params = ro.reward_params_of(env)
+    watch_key = f"eval/reward/{watch_term}" if watch_term else None
     run_path = Path(run_dir) if run_dir is not None else None
     # Multi-process (train/distributed.py): every process runs this loop on one shared
     # run directory; all take part in checkpoint saves, process 0 alone writes files.
@@ -213,6 +271,7 @@ def train(
         start_epoch = int(state.training.epoch)
         if start_epoch == 0 and not resume:
             rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0)}
+            _watch(rec, history, watch_key, watch_window, verbose)
             rec["walltime"] = time.perf_counter() - t_start
             rec["time/compile_s"] = compile_s
             history.append(rec)
@@ -242,6 +301,7 @@ def train(
             t_eval = time.perf_counter()
             record.update(_eval_record(trainer, state, reward_params, epoch + 1))
             record["time/eval_s"] = time.perf_counter() - t_eval
+            _watch(record, history, watch_key, watch_window, verbose)
             save = run_path is not None and ckpts is not None and (
                 (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == trainer.num_epochs)
             if save:
@@ -257,7 +317,7 @@ def train(
                 ckpts.save(step, _checkpoint_items(state, cfg.checkpoint_replay))
                 last_ckpt = step
             if log_path is not None:
-                rd.plot_curves(log_path, history)
+                rd.plot_curves(log_path, history, watch_key=watch_key)
             epochs_done += 1
             if verbose:
                 eta = (time.perf_counter() - loop_start) / epochs_done * (

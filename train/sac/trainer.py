@@ -448,6 +448,17 @@ def reschedule(trainer: Trainer, env: Any, config: SACConfig) -> Trainer:
     return trainer  # check_trainer_fits names what differs
 
 
+def _reward_classes(fn: Any) -> tuple[type, ...]:
+    """A reward's class and, for a reward that wraps others (a dataclass whose fields
+    are rewards), theirs: a wrapper of another reward computes something else."""
+    if fn is None:
+        return (type(None),)
+    inner = [getattr(fn, f.name) for f in dataclasses.fields(fn)] if (
+        dataclasses.is_dataclass(fn) and not isinstance(fn, type)) else []
+    return (type(fn), *(c for x in inner if hasattr(x, "init_params")
+                        for c in _reward_classes(x)))
+
+
 def check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
     """A reused trainer must have been built for this env class/config and SAC config.
 
@@ -465,7 +476,8 @@ def check_trainer_fits(trainer: Trainer, env: Any, config: SACConfig) -> None:
         problems.append(f"env is a {type(env).__name__}, trainer's a {type(trainer.env).__name__}")
     elif getattr(env, "config", None) != getattr(trainer.env, "config", None):
         problems.append("env config differs")
-    if type(getattr(env, "reward_fn", None)) is not type(getattr(trainer.env, "reward_fn", None)):
+    if _reward_classes(getattr(env, "reward_fn", None)) != _reward_classes(
+            getattr(trainer.env, "reward_fn", None)):
         problems.append("reward function class differs")
     if problems:
         raise ValueError("the trainer was built for another setup: " + "; ".join(problems))
