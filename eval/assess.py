@@ -33,6 +33,10 @@ class AssessConfig:
     n_rated: int = 24  # ratings per policy, as the paper's ~24 people
     seed: int = 12345  # fresh episodes, distinct from training seeds
     batch_size: int = 500  # episodes per compiled call (memory only)
+    # Other simulated pools that also rate every policy (names of train.raters'
+    # NAMED_POOLS or pool files, each with its own score weights): a result tuned to
+    # the default pool's taste shows in humanness_by_pool.
+    extra_pools: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if min(self.n_episodes, self.n_trials, self.n_rated, self.batch_size) < 1:
@@ -102,16 +106,27 @@ class Assessor:
                 ds.arrays, control_dt=float(self.env_config.control_dt))),
             "humanness": humanness(ds, c.n_rated, c.seed),
         }
+        if c.extra_pools:
+            out["humanness_by_pool"] = {pool_name(p): humanness(ds, c.n_rated, c.seed, p)
+                                        for p in c.extra_pools}
         return out, ds
 
 
-def humanness(ds: Any, n_rated: int, seed: int) -> dict[str, Any]:
-    """Simulated 1-5 ratings of the first ``n_rated`` rollouts, one rater each."""
-    from train.raters import default_pool, rate_trajectories, score_dataset
+def pool_name(spec: str) -> str:
+    """A pool's short name: a named pool's own, a pool file's stem."""
+    return Path(spec).stem if spec.endswith(".json") else spec
 
-    scores = score_dataset(ds)
-    pool = default_pool(float(ds.manifest["env_config"]["control_dt"]))
-    ratings = rate_trajectories(scores, ds.ids[:n_rated], pool, seed=seed)
+
+def humanness(ds: Any, n_rated: int, seed: int, pool: str = "default") -> dict[str, Any]:
+    """Simulated 1-5 ratings of the first ``n_rated`` rollouts, one rater each, by
+    ``pool`` (a named pool or a pool file, judging by its own score weights if it has
+    them)."""
+    from train.raters import ScoreConfig, rate_trajectories, resolve_pool, score_dataset
+
+    raters, weights = resolve_pool(pool, float(ds.manifest["env_config"]["control_dt"]))
+    score = weights or ScoreConfig()
+    scores = score_dataset(ds, score)
+    ratings = rate_trajectories(scores, ds.ids[:n_rated], raters, seed=seed, cfg=score)
     values = np.array([r.rating for r in ratings], float)
     return {
         "ratings": values.astype(int).tolist(),

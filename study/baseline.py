@@ -109,13 +109,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = False,
-        env: CupPlacementEnv | None = None, trainer: sac.Trainer | None = None
-        ) -> dict[str, Any]:
+        env: CupPlacementEnv | None = None, trainer: sac.Trainer | None = None,
+        watch_term: str | None = None) -> dict[str, Any]:
     """Train into ``run`` (continuing it if ``resume``), evaluate, write eval.json.
 
     ``env`` may carry another reward function whose params make it the hand-coded
     reward (e.g. `study.rlhf.hand_coded_as_learned`), with a ``trainer`` built for it,
-    so the baseline and the RLHF runs share one compiled program.
+    so the baseline and the RLHF runs share one compiled program. ``watch_term``: a
+    reward term ``env`` reports but does not pay, watched for overoptimisation
+    (`train.sac.overoptimisation`).
     """
     env = env if env is not None else CupPlacementEnv(cfg.env)
     run = Path(run)
@@ -124,7 +126,7 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
     trainer = trainer if trainer is not None else sac.make_trainer(env, cfg.sac)
     t0 = time.perf_counter()
     result = sac.train(
-        env, cfg.sac, run, resume=bool(resume), trainer=trainer,
+        env, cfg.sac, run, resume=bool(resume), trainer=trainer, watch_term=watch_term,
         extra_config={"command": "study.baseline", "preset": extra["preset"],
                       "baseline": {"eval_episodes": cfg.eval_episodes,
                                    "eval_seed": cfg.eval_seed}},

@@ -9,11 +9,16 @@
    1000 preferences), SAC from scratch on each learned reward (`study.rlhf`);
 3. ours: RLHF as fine-tuning of the baseline on hand-coded + learned reward, with a
    second round of preferences on the fine-tuned policy's own behaviour;
-4. evaluation of every policy (and of the scripted controller, as a humanlike
+4. the diagnostic upper bound (B-Pref's oracle): SAC on the raters' hidden score
+   itself, from scratch (``oracle``) and as fine-tuning of the baseline
+   (``oracle_ft``); every SAC run watches that score as ``gold`` for overoptimisation;
+   ``--pools=reweighted,bpref`` re-runs ``--pool_variant`` (labels, reward model, SAC)
+   against other simulated pools, rated by them;
+5. evaluation of every policy (and of the scripted controller, as a humanlike
    reference): success over the paper's 20 trials and over 1000, two-proportion
    z-tests against the baseline, simulated humanness with Student and Welch t-tests,
    behaviour measures;
-5. ``report.md`` and ``report.html`` in the run directory, with each table beside the
+6. ``report.md`` and ``report.html`` in the run directory, with each table beside the
    paper's numbers, the figures, the configs and the versions.
 
 This module runs the stages (and keeps each policy's assessment); the tables are
@@ -40,8 +45,15 @@ from train import run_dir as rd
 from train import sac
 
 # The 100-preference run goes last: it matters least, so a run cut short by a time
-# limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels).
-TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "rlhf_small")
+# limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
+# so does the oracle's fine-tuning.
+TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_small")
+# How each policy is made: (pairs field of PaperConfig or None, study.rlhf variant,
+# fine-tunes the baseline).
+RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
+           "rlhf_small": ("small_pairs", "paper", False),
+           "ours": ("large_pairs", "finetune", True),
+           "oracle": (None, "oracle", False), "oracle_ft": (None, "oracle", True)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +63,7 @@ class PaperConfig:
     # What this call trains and assesses, trained in the order of TRAIN_ORDER whatever
     # the order here. A study can be split over several calls (machines with a time
     # limit per command) that share one run root: a later call keeps what exists.
-    policies: str = "baseline,rlhf_large,ours,rlhf_small"
+    policies: str = "baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small"
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -65,6 +77,11 @@ class PaperConfig:
     ours_hand_weight: float = 1.0
     ours_learned_weight: float = 1.0
     ours_rounds: int = 2
+    oracle_scale: float = 100.0  # the oracle's reward: this x the per-step score
+    # Other simulated pools (names, train/pools/ stems or files) that re-run
+    # pool_variant from its labels on, and that rate every policy beside the default.
+    pools: str = ""
+    pool_variant: str = "ours"
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     baseline_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     rlhf_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
@@ -81,10 +98,29 @@ class PaperConfig:
         if unknown or not self.policy_list:
             raise cli.ConfigError(f"--policies must be a comma list of {TRAIN_ORDER}, got "
                                   f"{self.policies!r}")
+        if self.pool_variant not in RECIPES:
+            raise cli.ConfigError(f"--pool_variant must be one of {tuple(RECIPES)}, got "
+                                  f"{self.pool_variant!r}")
+        from train.raters import NAMED_POOLS, pool_file
+
+        for pool in self.pool_list:
+            if pool not in NAMED_POOLS and pool_file(pool) is None:
+                raise cli.ConfigError(f"--pools: no pool {pool!r} (named pools "
+                                      f"{sorted(NAMED_POOLS)}, train/pools/ stems, files)")
 
     @property
     def policy_list(self) -> tuple[str, ...]:
         return tuple(p.strip() for p in self.policies.split(",") if p.strip())
+
+    @property
+    def pool_list(self) -> tuple[str, ...]:
+        return tuple(p.strip() for p in self.pools.split(",") if p.strip())
+
+    def pool_runs(self) -> dict[str, str]:
+        """Run name -> pool of each re-run against another pool."""
+        from eval.assess import pool_name
+
+        return {f"{self.pool_variant}_pool_{pool_name(p)}": p for p in self.pool_list}
 
 
 def cpu_config() -> PaperConfig:
@@ -95,7 +131,7 @@ def cpu_config() -> PaperConfig:
         env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
         eval_episodes=64, rated_episodes=12, trials=20,
         baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
-        rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1,
+        rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1, pools="reweighted,bpref",
     )
 
 
@@ -109,7 +145,7 @@ def gpu_config() -> PaperConfig:
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
-        collect_batch=100, ours_rounds=1, rated_episodes=200,
+        collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
     )
 
 
@@ -142,7 +178,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
 
 
 def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> Path:
-    from study import baseline
+    from study import baseline, rlhf
 
     out = root / layout.BASELINE
     if layout.is_done(out):
@@ -152,40 +188,75 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
         return Path(cfg.baseline_run)
     bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env,
                                    eval_episodes=cfg.eval_episodes)
-    # The shared trainer's env is the hand-coded reward as a (1, 0) learned blend.
+    # The shared trainer's env is the hand-coded reward as a (1, 0) learned blend,
+    # reporting the raters' score as "gold" as every RLHF run's does.
+    env = trainer.env if trainer else rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env))
     baseline.run(bcfg, out, preset=preset, resume=(out / rd.CONFIG_FILE).exists(),
-                 env=trainer.env if trainer else None, trainer=trainer)
+                 env=env, trainer=trainer, watch_term="gold")
     layout.mark_done(out)
     return out
 
 
-def run_rlhf(cfg: PaperConfig, root: Path, name: str, n_pairs: int, variant: str,
-             baseline: Path, trainer: Any = None,
-             programs: dict[str, Any] | None = None) -> tuple[Path, Any]:
+def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: Any = None,
+             programs: dict[str, Any] | None = None, recipe: str | None = None,
+             pool: str = "") -> tuple[Path, Any]:
+    """Train policy ``name`` by `RECIPES` [``recipe``] (default: its own); ``pool``
+    labels (and defines gold) with another simulated pool."""
     from study import rlhf
 
     out = root / name
+    pairs_field, variant, from_baseline = RECIPES[recipe or name]
     is_ours = variant == "finetune"
+    n_pairs = getattr(cfg, pairs_field) if pairs_field else 1
+    label = rlhf.LabelSimConfig() if not pool else rlhf.LabelSimConfig(pool=pool)
     rcfg = rlhf.RLHFConfig(
-        n_pairs=n_pairs, variant=variant, baseline_run=str(baseline) if is_ours else "",
+        n_pairs=n_pairs, variant=variant,
+        baseline_run=str(baseline) if from_baseline else "",
         hand_weight=cfg.ours_hand_weight if is_ours else 0.0,
         learned_weight=cfg.ours_learned_weight if is_ours else 1.0,
         rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
         eval_episodes=cfg.eval_episodes,
-        rated_episodes=cfg.rated_episodes,
+        rated_episodes=cfg.rated_episodes, oracle_scale=cfg.oracle_scale,
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
-        sac=cfg.finetune_sac if is_ours else cfg.rlhf_sac,
+        label=label, sac=cfg.finetune_sac if from_baseline else cfg.rlhf_sac,
         stages=("collect", "label", "reward", "sac"),
     )
     large = root / "rlhf_large" / layout.DATASET
-    if is_ours and layout.is_done(large / layout.LABELS):
+    if is_ours and not pool and layout.is_done(large / layout.LABELS):
         # Round 0 of ours sees the very preferences the paper's 1000-preference model
         # saw; only what it does with them differs.
         rcfg = dataclasses.replace(rcfg, dataset=str(large), labels=str(
             layout.sim_labels(large, rcfg.seed)))
-    _log(f"{name}: {n_pairs} pairs, variant {variant}")
+    _log(f"{name}: " + ("the raters' score as reward" if variant == "oracle" else
+                        f"{n_pairs} pairs") + f", variant {variant}"
+         + (", from the baseline" if from_baseline else "") + (f", pool {pool}" if pool
+                                                                else ""))
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
+
+
+def labels_used(run: Path) -> int:
+    """Preferences an RLHF run asked for (all rounds; 0 for the oracle and baseline)."""
+    path = run / layout.RLHF_CONFIG_FILE
+    if not path.exists():
+        return 0
+    c = json.loads(path.read_text())
+    if c.get("variant") == "oracle":
+        return 0
+    return int(c["n_pairs"]) * int(c["rounds"]) * int(c.get("label", {}).get(
+        "labels_per_pair", 1))
+
+
+def fits(trainer: Any, cfg: PaperConfig, sac_cfg: sac.SACConfig) -> Any:
+    """``trainer`` if it can run ``sac_cfg`` (same programs), else None."""
+    if trainer is None:
+        return None
+    try:
+        sac.check_trainer_fits(sac.reschedule(trainer, trainer.env, sac_cfg), trainer.env,
+                               sac_cfg)
+    except ValueError:
+        return None
+    return trainer
 
 
 def existing_baseline(cfg: PaperConfig, root: Path, needed: bool) -> Path:
@@ -220,9 +291,14 @@ def final_policy(run: Path) -> Path:
     return run / layout.SAC if (run / layout.SAC).exists() else run
 
 
-def assess(assessor: Any, policies: dict[str, Path | None], root: Path) -> dict[str, Any]:
+def assess(assessor: Any, policies: dict[str, Path | None], root: Path,
+           pools: dict[str, str] | None = None) -> dict[str, Any]:
     """Assess policies (kept in ``assess/<name>/``), in the order given; keep 4
-    episodes of each for the frame strips and videos."""
+    episodes of each for the frame strips and videos. Each records the preferences
+    it was trained from (``labels_used``) and, for a re-run against another pool
+    (``pools``: run name -> pool), that pool's name (``pool``)."""
+    from eval.assess import pool_name
+
     results: dict[str, Any] = {}
     for name, run in policies.items():
         stage = layout.assessment(root, name)
@@ -234,6 +310,10 @@ def assess(assessor: Any, policies: dict[str, Path | None], root: Path) -> dict[
         io.atomic_write(episodes, lambda tmp, ds=ds: np.savez_compressed(
             tmp, qpos=ds.arrays["qpos"][:4], goal_pos=ds.arrays["goal_pos"][:4]))
         res["episodes"] = str(episodes.relative_to(root))
+        if run is not None:
+            res["labels_used"] = labels_used(root / name)
+        if name in (pools or {}):
+            res["pool"] = pool_name(pools[name])
         io.write_json(stage / layout.ASSESSMENT_FILE, res)
         layout.mark_done(stage)
         results[name] = res
@@ -251,42 +331,55 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     root.mkdir(parents=True, exist_ok=True)
     _log(f"run directory {root} (re-running continues where it stopped)")
     t0 = time.perf_counter()
-    runs = {name: root / name for name in ("baseline", "rlhf_small", "rlhf_large", "ours")}
+    pool_runs = cfg.pool_runs()
+    runs = {name: root / name for name in (*TRAIN_ORDER, *pool_runs)}
     wanted = cfg.policy_list
     from eval.assess import AssessConfig, Assessor
 
     assessor = Assessor(cfg.env, AssessConfig(n_episodes=cfg.eval_episodes,
-                                              n_trials=cfg.trials, n_rated=cfg.rated_episodes))
+                                              n_trials=cfg.trials, n_rated=cfg.rated_episodes,
+                                              extra_pools=cfg.pool_list))
     # Each policy is assessed as soon as it exists, so a run cut short still reports
     # what it finished (re-running, or --render_only, completes the report).
     if not cfg.render_only:
+        needs_base = any(RECIPES[p][2] for p in wanted if p in RECIPES)
         if "baseline" not in wanted:
-            runs["baseline"] = baseline = existing_baseline(cfg, root, needed="ours" in wanted)
+            runs["baseline"] = baseline = existing_baseline(cfg, root, needed=needs_base)
         shared = trainer = shared_trainer(cfg)
         if "baseline" in wanted:
             runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
             assess(assessor, {"baseline": baseline}, root)
         programs: dict[str, Any] = {}
-        if "rlhf_large" in wanted:
-            _, trainer = run_rlhf(cfg, root, "rlhf_large", cfg.large_pairs, "paper",
-                                  baseline, trainer, programs)
-            assess(assessor, {"rlhf_large": final_policy(runs["rlhf_large"])}, root)
-        if "ours" in wanted:
-            # Without a shared program, ours (another SAC config) compiles its own.
-            run_rlhf(cfg, root, "ours", cfg.large_pairs, "finetune", baseline, shared,
-                     programs)
-            assess(assessor, {"ours": final_policy(runs["ours"])}, root)
-        if "rlhf_small" in wanted:
-            run_rlhf(cfg, root, "rlhf_small", cfg.small_pairs, "paper", baseline, trainer,
-                     programs)
-            assess(assessor, {"rlhf_small": final_policy(runs["rlhf_small"])}, root)
+        oracle_trainer: Any = None
+        # Re-runs against other pools follow their variant: a call that trains it.
+        todo = [(p, p, "") for p in TRAIN_ORDER[1:] if p in wanted] + [
+            (name, cfg.pool_variant, pool) for name, pool in pool_runs.items()
+            if cfg.pool_variant in wanted]
+        for name, recipe, pool in todo:
+            from_baseline = RECIPES[recipe][2]
+            sac_cfg = cfg.finetune_sac if from_baseline else cfg.rlhf_sac
+            if RECIPES[recipe][1] == "oracle":
+                # The oracle's reward has other params than the learned ones: its own
+                # program, shared by its two runs where their configs allow.
+                _, t = run_rlhf(cfg, root, name, baseline, fits(oracle_trainer, cfg, sac_cfg),
+                                programs, recipe, pool)
+                oracle_trainer = t or oracle_trainer
+            else:
+                # Without a shared program, a fine-tune (another SAC config) compiles
+                # its own; the paper's runs keep the one they were given.
+                given = shared if from_baseline else trainer
+                _, t = run_rlhf(cfg, root, name, baseline, fits(given, cfg, sac_cfg),
+                                programs, recipe, pool)
+                if not from_baseline:
+                    trainer = t
+            assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {
         name: final for name, final in finals.items()
         if layout.is_done(layout.assessment(root, name)) or layout.is_done(final)}
     if cfg.include_scripted:
         policies["scripted"] = None
-    results = assess(assessor, policies, root)
+    results = assess(assessor, policies, root, pool_runs)
     vers = versions()
     timing = record_call(root, preset, None if cfg.render_only else {
         "wall_s": time.perf_counter() - t0, "policies": list(wanted), "versions": vers})

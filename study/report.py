@@ -20,7 +20,16 @@ from common import cli, io
 from common.stats import PAPER
 from mjx_stretch.env import EnvConfig
 from study import layout
-from study.tables import POLICY_LABELS, pct, table_behaviour, table_one, table_two
+from study.tables import (
+    pct,
+    policy_label,
+    table_behaviour,
+    table_iii,
+    table_one,
+    table_overoptimisation,
+    table_two,
+)
+from train import run_dir as rd
 
 
 # ------------------------------------------------------------------------------ media
@@ -77,6 +86,19 @@ def _html_table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def sac_evaluations(runs: dict[str, Path]) -> dict[str, list[dict[str, Any]]]:
+    """Each SAC run's evaluation records (metrics.jsonl), by label: the baseline's own
+    directory, an RLHF run's ``sac/`` or each round's."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for name, run in runs.items():
+        dirs = [run] if (run / rd.METRICS_FILE).exists() else sorted(
+            p.parent for p in run.glob(f"**/{layout.SAC}/{rd.METRICS_FILE}"))
+        for d in dirs:
+            label = policy_label(name) + (f" ({d.parent.name})" if d.parent != run else "")
+            out[label] = [r for r in rd.read_metrics(d) if r.get("eval/return") is not None]
+    return out
+
+
 def versions() -> dict[str, str]:
     import importlib.metadata as md
 
@@ -117,8 +139,14 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
             if src.exists():
                 dst = media / f"{name}_{src.parent.name}_{src.name}"
                 shutil.copyfile(src, dst)
-                figures.append((f"{POLICY_LABELS.get(name, name)}: {label}", dst))
+                figures.append((f"{policy_label(name)}: {label}", dst))
     t1h, t1r, t1s = table_one(results)
+    order = ["baseline", "scripted", "oracle", "oracle_ft", "rlhf_large", "ours"]
+    t3h, t3r, t3s = table_iii(results, order + sorted(n for n in results if "_pool_" in n))
+    watch = sac_evaluations(runs)
+    toh, tor = table_overoptimisation(watch)
+    warnings = [f"{label}: {r['warning/overoptimisation']}" for label, evals in watch.items()
+                for r in evals if r.get("warning/overoptimisation")]
     t2h, t2r, t2s = table_two(results)
     tbh, tbr = table_behaviour(results)
     acc_rows = []
@@ -141,11 +169,12 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
                 lo, hi = m["heldout_accuracy_ci95"]
                 acc += f" ({lo:.1%}-{hi:.1%}), {m['heldout_n_strict']} pairs"
             acc_rows.append([
-                f"{POLICY_LABELS.get(name, name)} ({mpath.parent.parent.name})", str(n_pairs),
+                f"{policy_label(name)} ({mpath.parent.parent.name})", str(n_pairs),
                 f"{paper_acc:.1%}" if paper_acc else "-",
                 acc if held == "heldout" else "-", pct(m.get("val_accuracy")),
                 pct(m.get("train_accuracy")), pct(ceiling)])
-    stats = {"table_one": t1s, "table_two": t2s}
+    stats = {"table_one": t1s, "table_two": t2s, "table_iii": t3s,
+             "overoptimisation_warnings": warnings}
     vers = vers or versions()
     io.write_json(root / layout.RESULTS_FILE, {"results": results, "stats": stats,
                                                  "config": cli.to_dict(cfg),
@@ -174,6 +203,21 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
                    acc_rows)),
         ("h2", "How each policy moved the cup"),
         ("table", (tbh, tbr)),
+        ("h2", "Table III: the oracle's upper bound and other rater pools"),
+        ("p", "The oracle trains SAC on the simulated raters' hidden score itself (a "
+              "diagnostic: no learned run sees it). If even it does not lift the cup, the "
+              "limit is on the RL side; if it does, it is the reward model and its data. "
+              "Re-runs against other pools are labelled by, and also rated by, that pool "
+              "(its own score weights), the baseline beside them rated by it too."),
+        ("table", (t3h, t3r)),
+        ("h2", "Overoptimisation watch: proxy against gold"),
+        ("p", "Gold is the raters' score of each evaluation episode, which every SAC run "
+              "reports but none is paid (Gao et al. 2022); the third panel of each reward "
+              "curve below plots it beside the proxy return. "
+              + (f"WARNING: the proxy rose while gold fell in {len(warnings)} evaluation "
+                 "window(s): " + "; ".join(warnings) if warnings else
+                 "No run's proxy rose while its gold fell.")),
+        ("table", (toh, tor)),
         ("h2", "Figures"),
     ]
     for caption, path in figures:
@@ -181,10 +225,10 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
     for name in results:
         strip, video = media / f"{name}_strip.png", media / f"{name}.mp4"
         if strip.exists():
-            blocks.append(("img", (f"{POLICY_LABELS.get(name, name)}: one rollout",
+            blocks.append(("img", (f"{policy_label(name)}: one rollout",
                                    strip.relative_to(root))))
         if video.exists():
-            blocks.append(("video", (POLICY_LABELS.get(name, name), video.relative_to(root))))
+            blocks.append(("video", (policy_label(name), video.relative_to(root))))
     blocks += [("h2", "Configuration"), ("pre", json.dumps(cli.to_dict(cfg), indent=1)),
                ("h2", "Versions"),
                ("pre", json.dumps({"training": trained[-1] if trained else vers,

@@ -23,7 +23,15 @@ method); ``finetune`` starts from ``--baseline_run``'s policy and critic and tra
 ``hand_weight * hand-coded + learned_weight * learned`` (the authors' first proposed
 fix). ``--rounds=K`` (the second fix) repeats collect-label-reward-sac K times, each
 round collecting from the previous round's policy and training the reward model on
-all labels so far.
+all labels so far. ``oracle`` (B-Pref's upper bound, a diagnostic) skips collection,
+labels and reward model: SAC trains on the raters' hidden score itself
+(`train.oracle.OracleReward`), from scratch or, with ``--baseline_run``, as
+fine-tuning of the baseline; if even it does not lift the cup, the limit is on the
+RL side.
+
+Every SAC run reports the raters' score (of the labelling pool's weights) as the
+never-paid reward term ``gold`` and watches it for overoptimisation (``--watch_gold``).
+``--label.pool=train/pools/reweighted.json`` (or ``bpref``) labels with another pool.
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ from train.reward import PRESETS as REWARD_PRESETS
 from train.reward import RewardTrainConfig
 
 STAGES = ("collect", "label", "reward", "sac", "eval")
-VARIANTS = ("paper", "finetune")
+VARIANTS = ("paper", "finetune", "oracle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +75,10 @@ class RLHFConfig:
     hand_weight: float = 0.0  # reward = hand_weight * hand-coded + learned_weight * learned
     learned_weight: float = 1.0
     rounds: int = 1
+    # Report the raters' hidden score as the reward term "gold" (never paid, never
+    # learned from) and warn when the learned return rises while it falls.
+    watch_gold: bool = True
+    oracle_scale: float = 100.0  # oracle: reward = scale x per-step score (~1 a step)
     stages: tuple[str, ...] = STAGES
     seed: int = 0
     eval_episodes: int = 1000
@@ -86,6 +98,11 @@ class RLHFConfig:
             raise cli.ConfigError(f"--variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "finetune" and not self.baseline_run and "sac" in self.stages:
             raise cli.ConfigError("--variant=finetune needs --baseline_run=<baseline SAC run>")
+        if self.variant == "oracle" and (self.rounds != 1 or self.labels or self.dataset):
+            raise cli.ConfigError("--variant=oracle trains on the raters' score itself: no "
+                                  "--rounds, --labels or --dataset")
+        if not self.oracle_scale > 0:
+            raise cli.ConfigError("--oracle_scale must be > 0")
         unknown = [s for s in self.stages if s not in STAGES]
         if unknown:
             raise cli.ConfigError(f"--stages: unknown stage(s) {unknown} (known: {STAGES})")
@@ -193,6 +210,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
         return out
     from train.raters import score_dataset
 
+    score = gold_score(cfg)
     obs, actions, ids, all_labels, hand, oracle = [], [], [], [], [], []
     for r, (dpath, lpath) in enumerate(zip(datasets, labels, strict=True)):
         ds = load_dataset(dpath)
@@ -206,7 +224,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
             all_labels.append(dataclasses.replace(
                 lab, pair_id=renum(lab.pair_id), left=renum(lab.left), right=renum(lab.right)))
         hand.append(ds.arrays)
-        oracle.append(score_dataset(ds).total)  # for the raters' ceiling on held-out pairs
+        oracle.append(score_dataset(ds, score).total)  # for the raters' ceiling on held-out pairs
     stats = hand_step_stats(hand[0])
     result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
                                 all_labels, cfg.reward, hand_stats=stats,
@@ -220,6 +238,24 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
     return out
 
 
+def gold_score(cfg: RLHFConfig) -> Any:
+    """The score the labelling pool judges by (its file's weights, --label.score_file
+    or --label.score): what "gold" means for this run."""
+    from train.label_sim import pool_and_score
+
+    return pool_and_score(cfg.label, float(cfg.env.control_dt))[1]
+
+
+def _watched(cfg: RLHFConfig, reward: Any, params: Any) -> CupPlacementEnv:
+    """The cup env paying ``reward``, reporting the raters' score as ``gold`` if
+    ``cfg.watch_gold`` (every env of one study alike, so they share one program)."""
+    if cfg.watch_gold:
+        from train.oracle import with_gold
+
+        reward, params = with_gold(reward, params, gold_score(cfg), cfg.env.control_dt)
+    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
+
+
 def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
     """The cup env with the trained preference reward fused into its step."""
     from mjx_stretch.rewards import HandCodedReward
@@ -229,7 +265,15 @@ def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
         reward_model, hand=HandCodedReward(cfg.env.reward),
         obs_size=CupPlacementEnv(cfg.env).observation_size, action_size=6,
         hand_weight=cfg.hand_weight, learned_weight=cfg.learned_weight)
-    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
+    return _watched(cfg, reward, params)
+
+
+def oracle_env(cfg: RLHFConfig) -> CupPlacementEnv:
+    """The cup env paying the raters' hidden score, step by step (the diagnostic)."""
+    from train.oracle import OracleReward
+
+    reward = OracleReward(gold_score(cfg), cfg.env.control_dt, cfg.oracle_scale)
+    return _watched(cfg, reward, reward.init_params())
 
 
 def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
@@ -246,21 +290,23 @@ def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
     reward = LearnedReward(cfg.reward.model, obs_size=obs_size, action_size=6,
                            hand=HandCodedReward(cfg.env.reward), hand_weight=1.0,
                            learned_weight=0.0)
-    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=reward.init_params())
+    return _watched(cfg, reward, reward.init_params())
 
 
 def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
               init_from: Path | None, trainer: Any = None) -> tuple[Path, Any]:
-    """SAC on the learned reward (from scratch, or fine-tuning ``init_from``)."""
+    """SAC on the learned reward, or the oracle's (from scratch, or fine-tuning
+    ``init_from``)."""
     if layout.is_done(out):
         _log(f"sac: {out} finished before, kept")
         return out, trainer
-    env = learned_env(cfg, reward_model)
+    oracle = cfg.variant == "oracle"
+    env = oracle_env(cfg) if oracle else learned_env(cfg, reward_model)
     trainer = trainer or sac.make_trainer(env, cfg.sac)
     resume = (out / rd.CONFIG_FILE).exists() and (out / rd.CHECKPOINT_DIR).is_dir()
     result = sac.train(env, cfg.sac, out, resume=resume, trainer=trainer,
-                       init_from=init_from,
-                       extra_config={"reward_model": str(reward_model),
+                       init_from=init_from, watch_term="gold" if cfg.watch_gold else None,
+                       extra_config={"reward_model": "oracle" if oracle else str(reward_model),
                                      "hand_weight": cfg.hand_weight,
                                      "learned_weight": cfg.learned_weight,
                                      "init_from": str(init_from) if init_from else None})
@@ -275,8 +321,10 @@ def stage_eval(cfg: RLHFConfig, policy_run: Path, out: Path) -> dict[str, Any]:
     if layout.is_done(out):
         _log(f"eval: {out} finished before, kept")
         return json.loads((out / layout.ASSESSMENT_FILE).read_text())
+    # A run labelled by another pool is also rated by it.
     acfg = AssessConfig(n_episodes=cfg.eval_episodes, n_rated=cfg.rated_episodes,
-                        n_trials=min(20, cfg.eval_episodes))
+                        n_trials=min(20, cfg.eval_episodes),
+                        extra_pools=() if cfg.label.pool == "default" else (cfg.label.pool,))
     result = assess_policy(policy_run, cfg.env, acfg)
     io.write_json(out / layout.ASSESSMENT_FILE, result)
     layout.mark_done(out)
@@ -301,8 +349,10 @@ def preflight(cfg: RLHFConfig) -> None:
         except ValueError as e:
             raise cli.ConfigError(str(e)) from None
         sac.check_memory(CupPlacementEnv(cfg.env), cfg.sac)
-    if cfg.variant == "finetune" and "sac" in cfg.stages:
+    if cfg.variant in ("finetune", "oracle") and cfg.baseline_run and "sac" in cfg.stages:
         sac.check_source_run(Path(cfg.baseline_run), cfg.sac, CupPlacementEnv(cfg.env))
+    if cfg.watch_gold or cfg.variant == "oracle":
+        gold_score(cfg)  # a bad pool or score file fails here, not after collection
 
 
 def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
@@ -319,7 +369,11 @@ def run(cfg: RLHFConfig, run_dir: Path, trainer: Any = None,
     datasets: list[Path] = []
     labels: list[Path] = []
     policy: Path | None = None
-    init = Path(cfg.baseline_run) if cfg.variant == "finetune" and cfg.baseline_run else None
+    init = Path(cfg.baseline_run) if cfg.variant in ("finetune", "oracle") and \
+        cfg.baseline_run else None
+    # The oracle needs no data: its reward is the raters' score itself.
+    stages = tuple(s for s in cfg.stages if cfg.variant != "oracle" or s in ("sac", "eval"))
+    cfg = dataclasses.replace(cfg, stages=stages)
     result: dict[str, Any] = {}
     for r in range(cfg.rounds):
         rdir = layout.round_dir(run_dir, r, cfg.rounds)

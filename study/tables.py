@@ -1,5 +1,7 @@
-"""The study's tables: Table I (task success), Table II (humanness) and the behaviour
-measures, each a header, rows of cells and (Tables I-II) the tests' statistics.
+"""The study's tables: Table I (task success), Table II (humanness), the behaviour
+measures, Table III (the oracle's upper bound and re-runs against other rater pools)
+and the overoptimisation watch, each a header, rows of cells and (Tables I-III) the
+tests' statistics.
 
 Pure functions of the results dict (`study.paper.assess`); no file IO. `study.report`
 writes them.
@@ -8,6 +10,7 @@ writes them.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -28,7 +31,19 @@ POLICY_LABELS = {
     "rlhf_large": "RLHF, 1000 preferences (paper's method)",
     "ours": "Ours: RLHF as fine-tuning of the baseline, hand-coded + learned reward",
     "scripted": "Scripted pick-and-place (reference, not learned)",
+    "oracle": "Oracle: SAC on the raters' hidden score (diagnostic upper bound)",
+    "oracle_ft": "Oracle as fine-tuning of the baseline (diagnostic upper bound)",
 }
+
+
+def policy_label(name: str) -> str:
+    """A policy's label; a re-run against another pool is its variant's, with the pool."""
+    if name in POLICY_LABELS:
+        return POLICY_LABELS[name]
+    variant, sep, pool = name.partition("_pool_")
+    if sep and variant in POLICY_LABELS:
+        return f"{POLICY_LABELS[variant]}; labelled by the {pool} pool"
+    return name
 
 
 def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
@@ -47,7 +62,7 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
         k, n = _count(res)
         lo, hi = wilson_interval(k, n)
         p_paper = paper.get(name)
-        cells = [POLICY_LABELS.get(name, name),
+        cells = [policy_label(name),
                  f"{p_paper[0] / p_paper[1]:.0%}" if p_paper else "-",
                  f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
                  f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
@@ -96,7 +111,7 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
         if name in ("rlhf_small", "rlhf_large"):
             paper_cell += " (its one RLHF policy)"
         first = np.asarray(h["ratings"][:panel], float)
-        cells = [POLICY_LABELS.get(name, name), paper_cell,
+        cells = [policy_label(name), paper_cell,
                  f"{h['mean']:.2f} ({h['sd']:.2f}), {h['n']}",
                  f"{first.mean():.2f} ({first.std(ddof=1):.2f})" if h["n"] > panel else "-"]
         if name == "baseline" or h["n"] < 2 or len(base) < 2:
@@ -130,9 +145,78 @@ def table_behaviour(results: dict[str, Any]) -> tuple[list[str], list[list[str]]
     rows = []
     for name, res in results.items():
         b = res["behaviour"]
-        rows.append([POLICY_LABELS.get(name, name)] + [
+        rows.append([policy_label(name)] + [
             fmt.format(b[k]) if _finite(b.get(k)) else "-" for k, _, fmt in keys])
     return header, rows
+
+
+def table_iii(results: dict[str, Any], names: Sequence[str] | None = None
+              ) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    """Table III: where the limit is. The oracle (the raters' score as the reward) next
+    to the baseline, the learned variants and the re-runs against other pools.
+
+    Every row is rated by the default pool and, for a re-run against another pool
+    (``res["pool"]``), also by that pool, the baseline by the same pool beside it for
+    the paired test. ``names``: the rows, in order (default: every result).
+    """
+    base = results.get("baseline")
+    header = ["variant", "labels used", "success (95% CI), episodes", "rated by",
+              "humanness mean (sd)", "paired p vs baseline, same episodes",
+              "travel lifted", "knocked over", "gripper jerk (m/s^3)"]
+    rows, stats = [], {}
+    for name in (names if names is not None else list(results)):
+        res = results.get(name)
+        if res is None:
+            continue
+        k, n = _count(res)
+        lo, hi = wilson_interval(k, n)
+        used = res.get("labels_used")
+        labels = ("none: the raters' score" if name.startswith("oracle") else
+                  "-" if used is None else str(used))
+        b = res["behaviour"]
+        tail = [pct0(b.get("lifted_fraction")), pct0(b.get("knocked_over")),
+                f"{b['gripper_jerk']:.1f}" if _finite(b.get("gripper_jerk")) else "-"]
+        pools = [("default", res["humanness"], base and base["humanness"])]
+        if res.get("pool"):
+            by = res.get("humanness_by_pool", {}).get(res["pool"])
+            theirs = base and base.get("humanness_by_pool", {}).get(res["pool"])
+            if by is not None:
+                pools.append((res["pool"], by, theirs))
+        for pool, h, hb in pools:
+            p_cell = "-"
+            if name != "baseline" and hb and len(hb["ratings"]) == len(h["ratings"]) > 1:
+                pt = paired_tests(h["ratings"], hb["ratings"])
+                stats.setdefault(name, {})[pool] = dataclasses.asdict(pt)
+                p_cell = f"t = {pt.paired_t:.2f}, p {_p(pt.paired_p)}"
+            rows.append([policy_label(name), labels, f"{k / n:.1%} ({lo:.1%}-{hi:.1%}), {n}",
+                         pool, f"{h['mean']:.2f} ({h['sd']:.2f})", p_cell, *tail])
+    return header, rows, stats
+
+
+def table_overoptimisation(watch: dict[str, Sequence[dict[str, Any]]]
+                           ) -> tuple[list[str], list[list[str]]]:
+    """Proxy (the return SAC maximised) and gold (the raters' score) at each SAC run's
+    first and last evaluation, and the evaluations flagged proxy-up-gold-down.
+
+    ``watch``: run label -> its evaluation records (``eval/return``,
+    ``eval/reward/gold``, ``warning/overoptimisation``).
+    """
+    header = ["SAC run", "proxy return, first -> last eval", "gold (raters' score), "
+              "first -> last eval", "evaluations flagged: proxy up, gold down"]
+    rows = []
+    for label, evals in watch.items():
+        ev = [r for r in evals if r.get("eval/reward/gold") is not None]
+        if not ev:
+            continue
+        flagged = [f"step {r['step']:,}" for r in ev if r.get("warning/overoptimisation")]
+        rows.append([label, f"{ev[0]['eval/return']:.2f} -> {ev[-1]['eval/return']:.2f}",
+                     f"{ev[0]['eval/reward/gold']:.3f} -> {ev[-1]['eval/reward/gold']:.3f}",
+                     ", ".join(flagged) or "none"])
+    return header, rows
+
+
+def pct0(x: Any) -> str:
+    return f"{float(x):.0%}" if _finite(x) else "-"
 
 
 def _p(p: float) -> str:

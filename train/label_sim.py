@@ -31,11 +31,13 @@ from train.labels import append_records, read_labels
 from train.pairs import random_pairs
 from train.raters import (
     NAMED_POOLS,
+    POOL_DIR,
     ScoreConfig,
     expected_agreement,
     label_agreement,
     label_pairs,
     load_score,
+    pool_file,
     pool_to_json,
     resolve_pool,
     score_dataset,
@@ -51,8 +53,9 @@ class LabelSimConfig:
     seed: int = 0               # rater assignment and answer noise
     pair_seed: int = 0          # the pairing, if pairs.json has to be made
     labels_per_pair: int = 1    # distinct raters per pair (the paper: one worker per pair)
-    # "default", "bpref" (one rater per B-Pref teacher), "oracle", or a JSON pool file
-    # (train/pools/: a list of RaterParams, or {"score": {...}, "raters": ...})
+    # "default", "bpref" (one rater per B-Pref teacher), "oracle", a file of
+    # train/pools/ by its stem ("reweighted"), or a JSON pool file: a list of
+    # RaterParams, or {"score": {ScoreConfig fields}, "raters": [...] | "default"}
     pool: str = "default"
     score_file: str = ""        # JSON of ScoreConfig fields; replaces --score.* when set
     out: str = ""               # label file; default <dataset>/labels/sim_s<seed>.jsonl
@@ -63,10 +66,11 @@ class LabelSimConfig:
     def __post_init__(self) -> None:
         if self.n_pairs < 1 or self.labels_per_pair < 1:
             raise ConfigError("n_pairs and labels_per_pair must be >= 1")
-        for name in ("score_file",) + (() if self.pool in NAMED_POOLS else ("pool",)):
-            if getattr(self, name) and not Path(getattr(self, name)).is_file():
-                raise ConfigError(f"--{name}={getattr(self, name)}: no such file (pools: "
-                                  f"{', '.join(NAMED_POOLS)} or a JSON file)")
+        if self.score_file and not Path(self.score_file).is_file():
+            raise ConfigError(f"--score_file={self.score_file}: no such file")
+        if self.pool not in NAMED_POOLS and pool_file(self.pool) is None:
+            raise ConfigError(f"--pool={self.pool}: no such pool ({', '.join(NAMED_POOLS)}, "
+                              f"a file of {POOL_DIR} by its stem, or a JSON file)")
 
 
 PRESETS: dict[str, Callable[[], LabelSimConfig]] = {

@@ -23,6 +23,7 @@ import datetime as _dt
 import json
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -311,12 +312,32 @@ def load_pool_file(path: str, control_dt: float = 0.1
     return pool, score
 
 
+# Pool files that ship with the code, found by their stem ("reweighted").
+POOL_DIR = Path(__file__).resolve().parent / "pools"
+
+
+def pool_file(spec: str) -> Path | None:
+    """The JSON file ``spec`` names: a path, or the stem of a file in `POOL_DIR`; None
+    for a named pool or a file that does not exist."""
+    if spec in NAMED_POOLS:
+        return None
+    for path in (Path(spec), POOL_DIR / f"{spec}.json"):
+        if path.is_file():
+            return path
+    return None
+
+
 def resolve_pool(spec: str, control_dt: float = 0.1
                  ) -> tuple[tuple[RaterParams, ...], ScoreConfig | None]:
-    """A pool by name (`NAMED_POOLS`) or from a JSON file (`load_pool_file`)."""
+    """A pool by name (`NAMED_POOLS`), shipped file stem (`POOL_DIR`) or JSON file
+    (`load_pool_file`), and the score weights it carries (None: the caller's)."""
     if spec in NAMED_POOLS:
         return tuple(NAMED_POOLS[spec](control_dt)), None
-    return load_pool_file(spec, control_dt)
+    path = pool_file(spec)
+    if path is None:
+        raise ValueError(f"pool {spec!r}: not one of {sorted(NAMED_POOLS)}, a file in "
+                         f"{POOL_DIR} or an existing JSON file")
+    return load_pool_file(str(path), control_dt)
 
 
 def discount_weights(horizon: int, gamma: float) -> np.ndarray:
