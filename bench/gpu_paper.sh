@@ -23,10 +23,16 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
   finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
   finished ours || rm -rf /tmp/runs/paper/assess/rlhf_large
-  for p in baseline rlhf_large ours rlhf_small; do
+  for p in baseline rlhf_large ours oracle oracle_ft rlhf_small; do
     if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
   done
-  [ -n "$policies" ] || { echo "nothing left to train"; policies=",rlhf_small"; }
+  # Re-runs against other pools (ours_pool_*) follow ours, so ours is always listed
+  # (a finished ours is kept, not retrained); an unfinished re-run is redone.
+  for d in /tmp/runs/paper/*_pool_*; do
+    [ -d "$d" ] || continue
+    if finished "$(basename "$d")"; then echo "kept $(basename "$d")"; else rm -rf "$d"; fi
+  done
+  case "$policies," in *,ours,*) ;; *) policies="$policies,ours";; esac
   policies="--policies=${policies#,}"
 fi
 start=$(date +%s)

@@ -86,6 +86,8 @@ class PaperConfig:
     baseline_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     rlhf_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     finetune_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
+    # The oracle from scratch (its fine-tuning runs finetune_sac).
+    oracle_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     collect_batch: int = 50
 
     def __post_init__(self) -> None:
@@ -131,7 +133,8 @@ def cpu_config() -> PaperConfig:
         env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
         eval_episodes=64, rated_episodes=12, trials=20,
         baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
-        rlhf_sac=tiny, finetune_sac=tiny, ours_rounds=1, pools="reweighted,bpref",
+        rlhf_sac=tiny, finetune_sac=tiny, oracle_sac=tiny, ours_rounds=1,
+        pools="reweighted,bpref",
     )
 
 
@@ -145,6 +148,8 @@ def gpu_config() -> PaperConfig:
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
+        # The upper bound trains as long as the baseline it is compared with.
+        oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
     )
 
@@ -218,7 +223,7 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         eval_episodes=cfg.eval_episodes,
         rated_episodes=cfg.rated_episodes, oracle_scale=cfg.oracle_scale,
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
-        label=label, sac=cfg.finetune_sac if from_baseline else cfg.rlhf_sac,
+        label=label, sac=sac_config(cfg, recipe or name),
         stages=("collect", "label", "reward", "sac"),
     )
     large = root / "rlhf_large" / layout.DATASET
@@ -233,6 +238,13 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
                                                                 else ""))
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
+
+
+def sac_config(cfg: PaperConfig, recipe: str) -> sac.SACConfig:
+    """The SAC config a policy of `RECIPES` trains with."""
+    _, variant, from_baseline = RECIPES[recipe]
+    return (cfg.finetune_sac if from_baseline else cfg.oracle_sac if variant == "oracle"
+            else cfg.rlhf_sac)
 
 
 def labels_used(run: Path) -> int:
@@ -357,7 +369,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             if cfg.pool_variant in wanted]
         for name, recipe, pool in todo:
             from_baseline = RECIPES[recipe][2]
-            sac_cfg = cfg.finetune_sac if from_baseline else cfg.rlhf_sac
+            sac_cfg = sac_config(cfg, recipe)
             if RECIPES[recipe][1] == "oracle":
                 # The oracle's reward has other params than the learned ones: its own
                 # program, shared by its two runs where their configs allow.

@@ -94,7 +94,8 @@ def sac_evaluations(runs: dict[str, Path]) -> dict[str, list[dict[str, Any]]]:
         dirs = [run] if (run / rd.METRICS_FILE).exists() else sorted(
             p.parent for p in run.glob(f"**/{layout.SAC}/{rd.METRICS_FILE}"))
         for d in dirs:
-            label = policy_label(name) + (f" ({d.parent.name})" if d.parent != run else "")
+            inner = d != run and d.parent != run  # a round's run: round<r>/sac
+            label = policy_label(name) + (f" ({d.parent.name})" if inner else "")
             out[label] = [r for r in rd.read_metrics(d) if r.get("eval/return") is not None]
     return out
 

@@ -1,8 +1,9 @@
 """The whole study end to end at toy size: `make paper`'s driver, then its report.
 
 One study covers the baseline, both paper-style RLHF runs, the fine-tuning variant,
-the assessment of every policy (and the scripted reference) and the report, with every
-SAC run of a call on one compiled program. It is split over two calls sharing a run
+the oracle (from scratch and fine-tuned), a re-run against another rater pool, the
+assessment of every policy (and the scripted reference) and the report, with every
+SAC run on a learned reward in a call on one compiled program. It is split over two calls sharing a run
 root, as a GPU machine with a per-command time limit needs: the second trains only
 what the first left out, and writes the report of the whole.
 """
@@ -24,8 +25,10 @@ TOY = [
     "--rlhf_sac.num_timesteps=1024", "--rlhf_sac.num_evals=1",
     "--finetune_sac.num_timesteps=1024", "--finetune_sac.num_evals=1",
     "--baseline_sac.min_replay_size=256", "--rlhf_sac.min_replay_size=256",
-    "--finetune_sac.min_replay_size=256",
+    "--finetune_sac.min_replay_size=256", "--pools=reweighted", "--pool_variant=rlhf_small",
 ]
+POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
+            "rlhf_small_pool_reweighted", "scripted"}
 
 
 @pytest.fixture(scope="module")
@@ -34,14 +37,14 @@ def study(tmp_path_factory):
     paper.main(["--preset=cpu", f"--run_root={root}", "--render=false",
                 "--policies=baseline,rlhf_large,ours", *TOY])
     assert not (root / "paper" / "rlhf_small").exists()
-    results = paper.main(["--preset=cpu", f"--run_root={root}", "--policies=rlhf_small",
-                          *TOY])
+    results = paper.main(["--preset=cpu", f"--run_root={root}",
+                          "--policies=rlhf_small,oracle,oracle_ft", *TOY])
     return root / "paper", results
 
 
 def test_every_policy_is_assessed(study):
     root, results = study
-    assert set(results) == {"baseline", "rlhf_small", "rlhf_large", "ours", "scripted"}
+    assert set(results) == POLICIES
     for name, res in results.items():
         s = res["success"]
         assert s["n_episodes"] == 16 and 0.0 <= s["success_rate"] <= 1.0, name
@@ -62,15 +65,15 @@ def test_report_has_the_tables_and_figures(study):
     _check_tables_against_results(md, json.loads((root / "results.json").read_text()))
     html = (root / "report.html").read_text()
     assert "<table>" in html and "<img" in html and "<video" in html
-    for name in ("baseline", "rlhf_small", "rlhf_large", "ours", "scripted"):
+    for name in POLICIES:
         assert (root / "media" / f"{name}_strip.png").stat().st_size > 1000
     stats = json.loads((root / "results.json").read_text())["stats"]
-    assert set(stats["table_one"]) == {"rlhf_small", "rlhf_large", "ours", "scripted"}
+    assert set(stats["table_one"]) == POLICIES - {"baseline"}
     # The study's wall-clock is the sum of the calls that trained, and the report
     # names the machine that trained.
     timing = json.loads((root / "timing.json").read_text())
     assert [c["policies"] for c in timing["calls"]] == [
-        ["baseline", "rlhf_large", "ours"], ["rlhf_small"]]
+        ["baseline", "rlhf_large", "ours"], ["rlhf_small", "oracle", "oracle_ft"]]
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
@@ -94,7 +97,7 @@ def _check_tables_against_results(md: str, saved: dict) -> None:
     """Every cell of Tables I and II is the results file's number, and the paper's
     numbers stand on exactly the rows the paper reported."""
     res = saved["results"]
-    label = {tables.POLICY_LABELS[k]: k for k in res}
+    label = {tables.policy_label(k): k for k in res}
     t1 = _md_table(md, "Table I: task success")
     assert {label[r["policy"]] for r in t1} == set(res)
     for row in t1:
@@ -147,6 +150,46 @@ def test_stages_wrote_their_outputs(study):
     assert cfg["extra"]["init_from"].endswith("baseline")
 
 
+def test_oracle_gold_watch_and_other_pool(study):
+    """The oracle trains on the raters' score (its return is scale x its gold); every
+    SAC run logs gold; the pool re-run is labelled and rated by its pool; Table III and
+    the watch table are the results' numbers."""
+    root, results = study
+    for run in ("oracle", "oracle_ft"):
+        cfg = json.loads((root / run / "rlhf_config.json").read_text())
+        assert cfg["variant"] == "oracle" and not (root / run / "dataset").exists()
+        evals = [json.loads(ln) for ln in (root / run / "sac" / "metrics.jsonl").open()
+                 if "eval/return" in ln]
+        for r in evals:
+            assert r["eval/return"] == pytest.approx(cfg["oracle_scale"] * r["eval/reward/gold"],
+                                                     rel=1e-3, abs=1e-3)
+    ft = json.loads((root / "oracle_ft" / "sac" / "config.json").read_text())
+    assert ft["extra"]["init_from"].endswith("baseline")
+    for run in ("baseline", "rlhf_large/sac", "ours/sac", "rlhf_small_pool_reweighted/sac"):
+        lines = (root / run / "metrics.jsonl").read_text().splitlines()
+        assert all("eval/reward/gold" in json.loads(ln) for ln in lines if "eval/return" in ln)
+    # The pool re-run's labels came from the reweighted pool, and its gold is its score.
+    agreement = json.loads((root / "rlhf_small_pool_reweighted" / "dataset" / "eval" /
+                            "sim_agreement_s0.json").read_text())
+    assert agreement["score"]["w_jerk"] == 1.0 and agreement["score"]["w_progress"] == 0.5
+    pooled = results["rlhf_small_pool_reweighted"]
+    assert pooled["pool"] == "reweighted" and pooled["labels_used"] == 6
+    assert results["oracle"]["labels_used"] == 0 and results["ours"]["labels_used"] == 10
+    for res in results.values():
+        assert len(res["humanness_by_pool"]["reweighted"]["ratings"]) == 6
+    md = (root / "report.md").read_text()
+    t3 = _md_table(md, "Table III")
+    by = {(r["variant"], r["rated by"]): r for r in t3}
+    lab = tables.policy_label("rlhf_small_pool_reweighted")
+    h = pooled["humanness_by_pool"]["reweighted"]
+    assert by[(lab, "reweighted")]["humanness mean (sd)"] == f"{h['mean']:.2f} ({h['sd']:.2f})"
+    assert by[(tables.policy_label("oracle"), "default")]["labels used"].startswith("none")
+    s = results["oracle"]["success"]
+    assert by[(tables.policy_label("oracle"), "default")][
+        "success (95% CI), episodes"].startswith(f"{s['success_rate']:.1%} (")
+    assert "Overoptimisation watch" in md and len(_md_table(md, "Overoptimisation watch")) >= 6
+
+
 def test_rerun_continues_without_retraining(study, tmp_path):
     # On a copy: the other tests read the study as its two calls left it.
     root = tmp_path / "paper"
@@ -155,7 +198,7 @@ def test_rerun_continues_without_retraining(study, tmp_path):
     results = paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--render=false",
                           *TOY])
     assert (root / "rlhf_large" / "sac" / "DONE.json").stat().st_mtime == mtime
-    assert set(results) == {"baseline", "rlhf_small", "rlhf_large", "ours", "scripted"}
+    assert set(results) == POLICIES
 
 
 def test_paper_config_errors_name_the_problem(tmp_path):
