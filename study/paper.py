@@ -362,28 +362,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
             assess(assessor, {"baseline": baseline}, root)
         programs: dict[str, Any] = {}
-        oracle_trainer: Any = None
         # Re-runs against other pools follow their variant: a call that trains it.
         todo = [(p, p, "") for p in TRAIN_ORDER[1:] if p in wanted] + [
             (name, cfg.pool_variant, pool) for name, pool in pool_runs.items()
             if cfg.pool_variant in wanted]
         for name, recipe, pool in todo:
+            # Every run (the oracle's too: a learned reward blended to zero, gold paid)
+            # has the same reward class and params: one program. A fine-tune without a
+            # shared program (another SAC config) compiles its own; the paper's runs
+            # keep the one they were given.
             from_baseline = RECIPES[recipe][2]
-            sac_cfg = sac_config(cfg, recipe)
-            if RECIPES[recipe][1] == "oracle":
-                # The oracle's reward has other params than the learned ones: its own
-                # program, shared by its two runs where their configs allow.
-                _, t = run_rlhf(cfg, root, name, baseline, fits(oracle_trainer, cfg, sac_cfg),
-                                programs, recipe, pool)
-                oracle_trainer = t or oracle_trainer
-            else:
-                # Without a shared program, a fine-tune (another SAC config) compiles
-                # its own; the paper's runs keep the one they were given.
-                given = shared if from_baseline else trainer
-                _, t = run_rlhf(cfg, root, name, baseline, fits(given, cfg, sac_cfg),
-                                programs, recipe, pool)
-                if not from_baseline:
-                    trainer = t
+            given = shared if from_baseline else trainer
+            _, t = run_rlhf(cfg, root, name, baseline, fits(given, cfg,
+                                                            sac_config(cfg, recipe)),
+                            programs, recipe, pool)
+            if not from_baseline:
+                trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {

@@ -246,13 +246,16 @@ def gold_score(cfg: RLHFConfig) -> Any:
     return pool_and_score(cfg.label, float(cfg.env.control_dt))[1]
 
 
-def _watched(cfg: RLHFConfig, reward: Any, params: Any) -> CupPlacementEnv:
-    """The cup env paying ``reward``, reporting the raters' score as ``gold`` if
-    ``cfg.watch_gold`` (every env of one study alike, so they share one program)."""
-    if cfg.watch_gold:
+def _watched(cfg: RLHFConfig, reward: Any, params: Any, pay: float = 0.0,
+             watch: bool | None = None) -> CupPlacementEnv:
+    """The cup env paying ``reward`` (+ ``pay`` x the raters' score), reporting that
+    score as ``gold`` if ``watch`` (default ``cfg.watch_gold``): every env of one study
+    alike, so they share one program."""
+    if cfg.watch_gold if watch is None else watch:
         from train.oracle import with_gold
 
-        reward, params = with_gold(reward, params, gold_score(cfg), cfg.env.control_dt)
+        reward, params = with_gold(reward, params, gold_score(cfg), cfg.env.control_dt,
+                                   pay=pay)
     return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
 
 
@@ -269,11 +272,16 @@ def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
 
 
 def oracle_env(cfg: RLHFConfig) -> CupPlacementEnv:
-    """The cup env paying the raters' hidden score, step by step (the diagnostic)."""
-    from train.oracle import OracleReward
+    """The cup env paying ``oracle_scale`` x the raters' hidden score, step by step (the
+    diagnostic): the learned runs' reward with its blend at zero and gold paid, so the
+    oracle runs the learned runs' compiled program."""
+    from models.reward_model import with_blend
 
-    reward = OracleReward(gold_score(cfg), cfg.env.control_dt, cfg.oracle_scale)
-    return _watched(cfg, reward, reward.init_params())
+    env = hand_coded_as_learned(cfg)
+    base = env.reward_fn.base if cfg.watch_gold else env.reward_fn
+    params = env.reward_params["base"] if cfg.watch_gold else env.reward_params
+    return _watched(cfg, base, with_blend(params, 0.0, 0.0), pay=cfg.oracle_scale,
+                    watch=True)
 
 
 def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:

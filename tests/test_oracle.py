@@ -114,6 +114,10 @@ def test_with_gold_pays_the_base_and_reports_gold(rollout):
     assert float(r) == pytest.approx(float(r_base))
     assert float(terms["gold"]) == pytest.approx(float(g))
     assert set(terms) == set(base_terms) | {"gold"}
+    # Paying gold (the oracle) adds pay x gold; the same params' structure either way.
+    paid = {**params, "pay": jp.float32(100.0)}
+    assert float(fn(paid, ctx)[0]) == pytest.approx(float(r_base) + 100.0 * float(g), rel=1e-5)
+    assert jax.tree.structure(paid) == jax.tree.structure(params)
     with pytest.raises(ValueError, match="already reports"):
         WithGold(fn, fn.gold)(
             {"base": params, "gold": fn.gold.init_params()}, ctx)
@@ -174,5 +178,7 @@ def test_label_sim_labels_with_another_pool_and_its_weights(tmp_path):
                        score_file=str(weights)), log=lambda _: None)
     truth = json.loads((tmp_path / "ds" / "eval" / "rater_scores.json").read_text())
     assert truth["score_config"]["w_jerk"] == 3.0
-    with pytest.raises(ConfigError, match="no such file"):
+    with pytest.raises(ConfigError, match="--pool=nope.json: no such pool"):
         LabelSimConfig(pool="nope.json")
+    with pytest.raises(ConfigError, match="--score_file=nope.json: no such file"):
+        LabelSimConfig(score_file="nope.json")

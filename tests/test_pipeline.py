@@ -3,9 +3,9 @@
 One study covers the baseline, both paper-style RLHF runs, the fine-tuning variant,
 the oracle (from scratch and fine-tuned), a re-run against another rater pool, the
 assessment of every policy (and the scripted reference) and the report, with every
-SAC run on a learned reward in a call on one compiled program. It is split over two calls sharing a run
-root, as a GPU machine with a per-command time limit needs: the second trains only
-what the first left out, and writes the report of the whole.
+SAC run of a call (the oracle's too) on one compiled program. It is split over two
+calls sharing a run root, as a GPU machine with a per-command time limit needs: the
+second trains only what the first left out, and writes the report of the whole.
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ TOY = [
     "--rlhf_sac.num_timesteps=1024", "--rlhf_sac.num_evals=1",
     "--finetune_sac.num_timesteps=1024", "--finetune_sac.num_evals=1",
     "--baseline_sac.min_replay_size=256", "--rlhf_sac.min_replay_size=256",
-    "--finetune_sac.min_replay_size=256", "--pools=reweighted", "--pool_variant=rlhf_small",
+    "--finetune_sac.min_replay_size=256", "--oracle_sac.num_timesteps=1024",
+    "--oracle_sac.num_evals=1", "--oracle_sac.min_replay_size=256",
+    "--pools=reweighted", "--pool_variant=rlhf_small",
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
             "rlhf_small_pool_reweighted", "scripted"}

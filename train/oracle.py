@@ -6,7 +6,7 @@ score itself. It is a *diagnostic*: an upper bound on what any learned reward ca
 teach SAC here. If SAC on the oracle does not lift the cup, the limit is on the RL side
 (exploration, horizon, actions); if it does, the limit is the reward model and its
 data. The learned runs never train on it: they see it only as `WithGold`'s reported
-``gold`` term, the overoptimisation watch of Gao et al. (2022).
+``gold`` term (paid with weight 0), the overoptimisation watch of Gao et al. (2022).
 
 Both are `mjx_stretch.rewards.RewardFn`s: params are data (the `ScoreConfig` weights
 and scales), so another weight set runs through the same compiled step.
@@ -117,10 +117,12 @@ def oracle_terms(p: dict[str, jax.Array], ctx: RewardContext) -> dict[str, jax.A
 class WithGold:
     """Pays ``base``'s reward and reports ``gold``'s alongside it as the term ``name``.
 
-    The learner sees only ``base`` (the proxy); the env's metrics carry the gold value
-    per step, so an evaluation's episode terms hold the gold return beside the proxy
-    return, from the same compiled rollout. ``gold_terms`` also reports each of
-    gold's own terms as ``<name>/<term>`` (for diagnostics; off by default).
+    The env's metrics carry the gold value per step, so an evaluation's episode terms
+    hold the gold return beside the proxy return, from the same compiled rollout.
+    Params ``pay`` (data) adds ``pay x gold`` to the reward: 0 for every learned run
+    (the learner sees only ``base``, the proxy), the oracle's scale for the oracle run
+    (its base blended to zero), so the oracle and the learned runs share one program.
+    ``gold_terms`` also reports gold's own terms as ``<name>/<term>`` (diagnostics).
     """
 
     base: RewardFn
@@ -129,7 +131,8 @@ class WithGold:
     gold_terms: bool = False
 
     def init_params(self) -> dict[str, Any]:
-        return {"base": self.base.init_params(), "gold": self.gold.init_params()}
+        return {"base": self.base.init_params(), "gold": self.gold.init_params(),
+                "pay": jp.float32(0.0)}
 
     def __call__(self, params: dict[str, Any], ctx: RewardContext
                  ) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -137,12 +140,16 @@ class WithGold:
         g, g_terms = self.gold(params["gold"], ctx)
         if self.name in terms:
             raise ValueError(f"the base reward already reports a term {self.name!r}")
+        # Not pay * g: an unpaid gold must not reach the reward even if it were inf.
+        reward = reward + jp.where(params["pay"] != 0, params["pay"] * g, 0.0)
         extra = {f"{self.name}/{k}": v for k, v in g_terms.items()} if self.gold_terms else {}
         return reward, {**terms, self.name: g, **extra}
 
 
 def with_gold(base: RewardFn, base_params: Any, score: ScoreConfig = ScoreConfig(),
-              control_dt: float | None = None, name: str = "gold") -> tuple[WithGold, Any]:
-    """``base`` watched by the raters' score (unscaled: the gold return is the score)."""
+              control_dt: float | None = None, name: str = "gold", pay: float = 0.0
+              ) -> tuple[WithGold, Any]:
+    """``base`` watched by the raters' score (unscaled: the gold return is the score);
+    ``pay`` > 0 also pays it (the oracle)."""
     fn = WithGold(base, OracleReward(score, control_dt), name)
-    return fn, {"base": base_params, "gold": fn.gold.init_params()}
+    return fn, {"base": base_params, "gold": fn.gold.init_params(), "pay": jp.float32(pay)}
