@@ -3,6 +3,7 @@ the proxy; pools may carry their own score weights."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -182,3 +183,25 @@ def test_label_sim_labels_with_another_pool_and_its_weights(tmp_path):
         LabelSimConfig(pool="nope.json")
     with pytest.raises(ConfigError, match="--score_file=nope.json: no such file"):
         LabelSimConfig(score_file="nope.json")
+
+
+def test_oracle_env_shares_the_learned_runs_program_shapes():
+    """The study's oracle env is the learned runs' reward (blend 0, 0) with gold paid:
+    same reward classes and params structure (one compiled SAC program), pay > 0 only
+    there, and a pool's own weights are the gold of a run labelled by it."""
+    from study import rlhf
+    from train.label_sim import LabelSimConfig
+    from train.sac.trainer import _reward_classes
+
+    cfg = rlhf.RLHFConfig(env=EnvConfig(episode_length=T))
+    learned, oracle = rlhf.hand_coded_as_learned(cfg), rlhf.oracle_env(cfg)
+    assert _reward_classes(learned.reward_fn) == _reward_classes(oracle.reward_fn)
+    assert jax.tree.structure(learned.reward_params) == jax.tree.structure(
+        oracle.reward_params)
+    assert float(learned.reward_params["pay"]) == 0.0
+    assert float(oracle.reward_params["pay"]) == cfg.oracle_scale
+    assert float(oracle.reward_params["base"].hand_weight) == 0.0
+    assert float(oracle.reward_params["base"].learned_weight) == 0.0
+    pooled = dataclasses.replace(cfg, label=LabelSimConfig(pool="reweighted"))
+    gold = rlhf.hand_coded_as_learned(pooled).reward_params["gold"]
+    assert float(gold["w_jerk"]) == 1.0 and float(gold["w_progress"]) == 0.5
