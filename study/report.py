@@ -213,8 +213,8 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
         ("table", (t3h, t3r)),
         ("h2", "Overoptimisation watch: proxy against gold"),
         ("p", "Gold is the raters' score of each evaluation episode, which every SAC run "
-              "reports but none is paid (Gao et al. 2022); the third panel of each reward "
-              "curve below plots it beside the proxy return. "
+              "reports and only the oracle is paid (Gao et al. 2022); the third panel of "
+              "each reward curve below plots it beside the proxy return. "
               + (f"WARNING: the proxy rose while gold fell in {len(warnings)} evaluation "
                  "window(s): " + "; ".join(warnings) if warnings else
                  "No run's proxy rose while its gold fell.")),
