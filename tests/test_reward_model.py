@@ -150,8 +150,9 @@ def test_learned_reward_matches_hand_scale(data, trained) -> None:
 
 
 def test_mean_aggregation_is_horizon_invariant() -> None:
-    """A trajectory that loops back to its start, played twice, keeps its logit."""
-    cfg = RewardModelConfig(hidden_sizes=(8,))
+    """A trajectory that loops back to its start, played twice, keeps its logit (for
+    inputs that do not see the position in the episode or the previous action)."""
+    cfg = RewardModelConfig(hidden_sizes=(8,), inputs=("obs", "action", "dobs"))
     reward = LearnedReward(cfg, obs_size=OBS, action_size=ACT, hand=StandInHand())
     p = reward.init_params()
     mlp = jax.tree.map(lambda x: x + 0.1, p.mlp)  # non-zero output layer
