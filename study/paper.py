@@ -134,7 +134,9 @@ def cpu_config() -> PaperConfig:
         eval_episodes=64, rated_episodes=12, trials=20,
         baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
         rlhf_sac=tiny, finetune_sac=tiny, oracle_sac=tiny, ours_rounds=1,
-        pools="reweighted,bpref",
+        # Re-runs against other pools are two more RLHF runs: the GPU preset's; the
+        # pipeline test covers one at toy size.
+        pools="",
     )
 
 
