@@ -49,7 +49,7 @@ class OnlineConfig:
     query_episodes: int = 32  # episodes of the current policy rolled out per round
     selection: str = "disagreement"  # uniform | disagreement | entropy (train.online.queries)
     labeller: str = "sim"  # sim: the simulated pool; people: the labelling page's store
-    pool: str = "default"  # sim: default | oracle | a JSON file of RaterParams
+    pool: str = "default"  # sim: default | bpref | oracle | train/pools/ stem | JSON file
     people_wait_s: float = 3600.0  # people: how long one round waits for its answers
     people_poll_s: float = 10.0  # people: seconds between looks at the store
     hand_weight: float = 0.0  # env reward = hand_weight * hand-coded + learned_weight *

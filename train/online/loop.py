@@ -61,11 +61,10 @@ from models.reward_model import (
 )
 from train import collect
 from train.dataset import Pair, make_dataset, pair_id, save_dataset, save_pairs, traj_id
-from train.label_sim import _pool
 from train.labels import PreferenceLabel, append_records, read_labels
 from train.online import queries as q
 from train.online.config import OnlineConfig
-from train.raters import ScoreConfig, label_pairs, score_arrays
+from train.raters import ScoreConfig, label_pairs, resolve_pool, score_arrays
 from train.reward import TrainResult as RewardResult
 from train.reward import hand_step_stats, save_reward_model, train_reward_model
 from train.sac import Trainer, make_trainer, policy_params
@@ -138,8 +137,9 @@ def ask_simulated(round_dir: Path, ds_arrays: Mapping[str, np.ndarray], ids: Seq
                   ) -> list[PreferenceLabel]:
     """Label a round's pairs with the simulated pool; written to ``<round>/labels/`` and
     read back from there, the path people's labels take too."""
-    pool = _pool(cfg.pool, cfg.env.control_dt)
-    scores = score_arrays(ds_arrays, ids, ScoreConfig(), cfg.env.control_dt)
+    pool, score = resolve_pool(cfg.pool, cfg.env.control_dt)
+    # A pool that carries its own weights judges by them (train/pools/*.json).
+    scores = score_arrays(ds_arrays, ids, score or ScoreConfig(), cfg.env.control_dt)
     labels = label_pairs(scores, pairs, pool, seed=cfg.seed * 100_003 + round_index)
     path = round_dir / "labels" / "sim.jsonl"
     io.atomic_write(path, lambda tmp: append_records(tmp, labels))
