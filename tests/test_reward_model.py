@@ -459,7 +459,9 @@ def test_segment_model_beats_the_mean_on_a_final_step_preference() -> None:
             "test": d.labels[1000:], "oracle": d.true_return}
     acc = {}
     for arch in ("mlp", "segment"):
-        model = dataclasses.replace(SMALL["model"], architecture=arch)
+        # The step's own inputs: with `last` a per-step MLP can see the end too.
+        model = dataclasses.replace(SMALL["model"], architecture=arch,
+                                    inputs=("obs", "action", "dobs"))
         acc[arch] = fit(data, mode="bradley_terry", model=model, learning_rate=3e-3,
                         patience=30).metrics["test_accuracy"]
     # 300 test pairs: chance 0.5 +- 0.03, the raters' ceiling ~0.92. With 1000 pairs
