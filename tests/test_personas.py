@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,7 +168,10 @@ def test_bench_cli_bad_variant_is_one_line_exit_2(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "bench.reward_personas", "--dataset=nowhere",
          "--variants=x: --model.nope=1"], capture_output=True, text=True, cwd=tmp_path,
-        env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)
+        # bench/ is a folder of the checkout, not an installed package.
+        env={**env, "JAX_PLATFORMS": "cpu",
+             "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                            env.get("PYTHONPATH", "")])}, timeout=300)
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "nope" in out.stderr.strip().splitlines()[-1]
 
