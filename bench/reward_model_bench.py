@@ -108,7 +108,7 @@ def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
             tc = RewardTrainConfig(mode=mode, model=model, batch_size=cfg.batch_size,
                                    max_epochs=cfg.epochs, patience=cfg.epochs)
             r = train_reward_model(data.obs, data.actions, data.traj_ids, data.labels, tc,
-                                   hand=_NoHand(), log=None)
+                                   hand=NoHand(), log=None)
             m = r.metrics
             results.append({
                 "mode": mode, "ensemble": ens, "epochs": m["epochs_run"],
@@ -123,8 +123,8 @@ def run_timing(cfg: BenchConfig) -> list[dict[str, Any]]:
 
 
 @dataclasses.dataclass(frozen=True)
-class _NoHand:
-    """A zero hand-coded reward, so timing does not need the env package."""
+class NoHand:
+    """A zero hand-coded reward: synthetic data has no cup, and timing needs no env."""
 
     def init_params(self) -> dict[str, Any]:
         return {}
@@ -189,7 +189,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
                                            batch_size=cfg.batch_size)
                     t0 = time.perf_counter()
                     r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
-                                           tr_labels, tc, hand=_NoHand(), hand_stats=hand_stats,
+                                           tr_labels, tc, hand=NoHand(), hand_stats=hand_stats,
                                            oracle_scores=tr_oracle, log=None,
                                            arrays=tr.arrays)
                     ev = evaluate_preferences(r.reward, r.params, test.arrays["obs"],

@@ -23,6 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from bench.reward_model_bench import NoHand
 from common import io
 from common.cli import ConfigError, parse_config
 from models.reward_model import RewardModelConfig
@@ -54,17 +55,6 @@ class BenchConfig:
     out: str = ""  # write the results as JSON here
 
 
-@dataclasses.dataclass(frozen=True)
-class _NoHand:
-    """A zero hand-coded reward (synthetic data has no cup)."""
-
-    def init_params(self) -> dict[str, Any]:
-        return {}
-
-    def __call__(self, params: Any, ctx: Any) -> tuple[Any, dict[str, Any]]:
-        return 0.0 * ctx.obs[..., 0], {}
-
-
 def run(cfg: BenchConfig) -> list[dict[str, Any]]:
     """One row per (judge, option, seed)."""
     rows = []
@@ -79,7 +69,7 @@ def run(cfg: BenchConfig) -> list[dict[str, Any]]:
                                        learning_rate=cfg.learning_rate,
                                        max_epochs=cfg.max_epochs, patience=cfg.patience)
                 r = train_reward_model(d.obs, d.actions, d.traj_ids, d.labels[:cfg.pairs], tc,
-                                       hand=_NoHand(), test_labels=d.labels[cfg.pairs:],
+                                       hand=NoHand(), test_labels=d.labels[cfg.pairs:],
                                        oracle_scores=d.true_return, log=None)
                 m = r.metrics
                 rows.append({"judge": judge, "option": name, "seed": seed,

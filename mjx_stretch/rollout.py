@@ -123,6 +123,16 @@ def rollout(env: Env, policy: StatePolicy, rng: jax.Array, n_episodes: int,
     return traj
 
 
+def dataset_arrays(traj: dict[str, Any]) -> dict[str, Any]:
+    """A `rollout` in the dataset layout (train/dataset.py) that `context_from_arrays`
+    reads: ``obs``, ``actions`` and the features, ``success [B, T]`` (after each step),
+    ``goal_pos [B, 3]``."""
+    f = {k.split("/", 1)[1]: v for k, v in traj.items() if k.startswith("features/")}
+    return dict(obs=traj["obs"], actions=traj["actions"], cup_pos=f["cup_pos"],
+                cup_up=f["cup_up"], gripper_pos=f["gripper_pos"], grasped=f["grasped"],
+                success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+
+
 def make_rollout_fn(env: Env, policy: StatePolicy, n_episodes: int,
                     episode_length: int | None = None) -> Callable[[jax.Array], dict]:
     """A jitted ``rng -> rollout`` for fixed sizes (compiles once)."""

@@ -18,7 +18,7 @@ from mjx_stretch.rewards import (
     context_from_arrays,
     dummy_context,
 )
-from mjx_stretch.rollout import make_rollout_fn
+from mjx_stretch.rollout import dataset_arrays, make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
 
 BATCH = 8
@@ -142,10 +142,7 @@ def test_context_from_arrays_matches_what_the_env_step_passed():
     tr = jax.tree.map(np.asarray, make_rollout_fn(
         env, lambda s, k: jp.clip(ctl.act(s) + 0.3 * jax.random.normal(k, (6,)), -1, 1),
         3)(jax.random.PRNGKey(3)))
-    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
-    arrays = dict(obs=tr["obs"], actions=tr["actions"], cup_pos=f["cup_pos"],
-                  cup_up=f["cup_up"], gripper_pos=f["gripper_pos"], grasped=f["grasped"],
-                  success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    arrays = dataset_arrays(tr)
     ctx = context_from_arrays(arrays)
     for name in _EchoContext.FIELDS:
         want = np.asarray(getattr(ctx, name)).reshape(3, 12, -1)

@@ -14,7 +14,7 @@ import pytest
 
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
 from mjx_stretch.rewards import HandCodedReward, context_from_arrays
-from mjx_stretch.rollout import make_rollout_fn
+from mjx_stretch.rollout import dataset_arrays, make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
 from train.oracle import OracleReward, WithGold, with_gold
 from train.raters import TERMS, ScoreConfig, score_arrays, step_terms
@@ -36,10 +36,7 @@ def rollout():
     tr = jax.tree.map(np.asarray, make_rollout_fn(
         env, lambda s, k: jp.clip(ctl.act(s) + 0.4 * jax.random.normal(k, (6,)), -1, 1),
         3)(jax.random.PRNGKey(5)))
-    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
-    arrays = dict(obs=tr["obs"], actions=tr["actions"], cup_pos=f["cup_pos"],
-                  cup_up=f["cup_up"], gripper_pos=f["gripper_pos"], grasped=f["grasped"],
-                  success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    arrays = dataset_arrays(tr)
     return arrays, tr, float(cfg.control_dt)
 
 

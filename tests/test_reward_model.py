@@ -404,7 +404,7 @@ def test_env_step_reward_equals_offline_step_scores() -> None:
     """The learned reward the env step pays is the per-step reward computed offline
     from the stored trajectory (context_from_arrays), every input group included."""
     from mjx_stretch.env import CupPlacementEnv, EnvConfig
-    from mjx_stretch.rollout import make_rollout_fn
+    from mjx_stretch.rollout import dataset_arrays, make_rollout_fn
 
     probe = CupPlacementEnv(EnvConfig(episode_length=10))
     reward = LearnedReward(RICH, obs_size=probe.observation_size, hand=StandInHand())
@@ -413,9 +413,7 @@ def test_env_step_reward_equals_offline_step_scores() -> None:
     tr = jax.tree.map(np.asarray, make_rollout_fn(
         env, lambda s, k: jax.random.uniform(k, (6,), minval=-1, maxval=1), 3)(
             jax.random.PRNGKey(1)))
-    f = {k.split("/", 1)[1]: v for k, v in tr.items() if k.startswith("features/")}
-    arrays = dict(cup_pos=f["cup_pos"], cup_up=f["cup_up"], gripper_pos=f["gripper_pos"],
-                  grasped=f["grasped"], success=f["success"][:, 1:], goal_pos=f["goal_pos"][:, 0])
+    arrays = dataset_arrays(tr)
     paid = tr["metrics/reward/learned"]
     assert paid.shape == (3, 10) and np.isfinite(paid).all() and paid.std() > 0.01
     feats = trajectory_features(RICH, tr["obs"], tr["actions"], arrays)
