@@ -63,6 +63,8 @@ class BenchConfig:
     obs_size: int = 0  # 0: the env's observation size
     epochs: int = 50
     modes: tuple[str, ...] = ("classifier", "bradley_terry")
+    # Values of the trainer's input_sparsity to compare (accuracy part), each mode with each.
+    sparsities: tuple[float, ...] = (0.0, 0.03)
     ensembles: tuple[int, ...] = (1, 5)
     hidden_sizes: tuple[int, ...] = (64, 64)
     batch_size: int = 32
@@ -181,12 +183,12 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
             tr_labels = [lab for p in tr_pairs for lab in by_pair[p.pair_id]]
             tr = ds.subset(sorted({t for p in tr_pairs for t in (p.a, p.b)}))
             tr_oracle = np.asarray([by_id[t] for t in tr.ids])
-            for mode in cfg.modes:
+            for mode, lam in [(m, x) for m in cfg.modes for x in cfg.sparsities]:
                 for ens in cfg.ensembles:
                     model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
                                               inputs=cfg.inputs)
                     tc = RewardTrainConfig(mode=mode, model=model, seed=seed,
-                                           batch_size=cfg.batch_size)
+                                           batch_size=cfg.batch_size, input_sparsity=lam)
                     t0 = time.perf_counter()
                     r = train_reward_model(tr.arrays["obs"], tr.arrays["actions"], tr.ids,
                                            tr_labels, tc, hand=NoHand(), hand_stats=hand_stats,
@@ -197,31 +199,34 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
                                               mode=mode, arrays=test.arrays)
                     m = r.metrics
                     results.append({
-                        "pairs": n, "mode": mode, "ensemble": ens, "seed": seed,
-                        "val_accuracy": m["val_accuracy"], "val_n": m["val_n_strict"],
+                        "pairs": n, "mode": mode, "input_sparsity": lam, "ensemble": ens,
+                        "seed": seed, "val_accuracy": m["val_accuracy"], "val_n": m["val_n_strict"],
                         "val_ceiling": m["val_oracle_accuracy"],
                         "test_accuracy": ev["accuracy"], "test_ceiling": ceiling_test,
                         "expected_ceiling": expected, "best_epoch": m["best_epoch"],
                         "seconds": time.perf_counter() - t0,
                         "traj_accuracy": ev.get("traj_accuracy"), "traj_ceiling": traj_ceiling})
-                    print(f"  {n} pairs {mode} x{ens} seed {seed}: val {m['val_accuracy']:.3f} "
+                    print(f"  {n} pairs {mode} l1={lam:g} x{ens} seed {seed}: val "
+                          f"{m['val_accuracy']:.3f} "
                           f"test {ev['accuracy']:.3f}", flush=True)
     rows = []
     for n in cfg.sizes:
-        for mode in cfg.modes:
+        for mode, lam in [(m, x) for m in cfg.modes for x in cfg.sparsities]:
             for ens in cfg.ensembles:
-                key = (n, mode, ens)
-                rs = [r for r in results if (r["pairs"], r["mode"], r["ensemble"]) == key]
+                key = (n, mode, lam, ens)
+                rs = [r for r in results
+                      if (r["pairs"], r["mode"], r["input_sparsity"], r["ensemble"]) == key]
                 va = np.asarray([r["val_accuracy"] for r in rs])
                 te = np.asarray([r["test_accuracy"] for r in rs])
                 tj = np.asarray([r["traj_accuracy"] for r in rs
                                  if r["traj_accuracy"] is not None], np.float64)
                 rows.append([
-                    f"{n} ({2 * n} prefs)", mode, ens, f"{PAPER.get(n, float('nan')):.3f}",
+                    f"{n} ({2 * n} prefs)", mode, f"{lam:g}", ens,
+                    f"{PAPER.get(n, float('nan')):.3f}",
                     f"{va.mean():.3f} ± {va.std():.3f}", f"{te.mean():.3f} ± {te.std():.3f}",
                     f"{ceiling_test:.3f}", f"{(te.mean() - 0.5) / (ceiling_test - 0.5):.0%}",
                     f"{tj.mean():.3f} / {traj_ceiling:.3f}" if tj.size else "-"])
-    print_table(["training pairs", "mode", "ens", "paper", "val acc", "test acc",
+    print_table(["training pairs", "mode", "input sparsity", "ens", "paper", "val acc", "test acc",
                  "ceiling", "of the way to ceiling", "per-traj test acc / ceiling"], rows)
     return results
 

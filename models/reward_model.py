@@ -190,6 +190,8 @@ INPUTS: Mapping[str, str] = {
     "progress": "step / horizon, in [0, 1) [1]",
     "last": "1 on the episode's last step, else 0: r_t = ... + last_t g(s_T) says how it "
             "ends [1]",
+    "final": "the state the episode ends in, o_{t+1} on its last step, zeros before: "
+             "a rule about how it ends is a function of this group alone [D]",
     "start": "cup and gripper displacement from where the episode began [6]",
     "jerk": "gripper jerk, third difference of its positions g_{t+1}-3g_t+3g_{t-1}-g_{t-2} "
             "[3]",
@@ -208,6 +210,7 @@ def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[
     """Width of each feature group, in order."""
     size = {"obs": obs_size, "action": action_size, "dobs": obs_size,
             "prev_action": action_size, "daction": action_size, "progress": 1, "last": 1,
+            "final": obs_size,
             "start": 6, "jerk": 3}
     return {g: size[g] for g in inputs}
 
@@ -235,6 +238,8 @@ def step_features(inputs: Sequence[str], ctx: Any) -> Array:
             return (ctx.step / ctx.horizon)[..., None]
         if g == "last":
             return (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
+        if g == "final":
+            return ctx.next_obs * (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
         if g == "start":
             return jnp.concatenate([ctx.cup_pos - ctx.start_cup_pos,
                                     ctx.gripper_pos - ctx.start_gripper_pos], axis=-1)
@@ -393,16 +398,20 @@ def input_stats(config: RewardModelConfig, features: np.ndarray, obs_size: int,
     """Per-feature mean/std over every step of raw features ``[..., T, F]``.
 
     Constant features (std below 1e-6: e.g. a goal that never moves in a dataset) get
-    std 1 so they are centred, not blown up; bounded groups keep mean 0, std 1.
+    std 1 so they are centred, not blown up; bounded groups keep mean 0, std 1; the
+    ``final`` group, zero but on the last step, takes its statistics from last steps.
     """
     x = np.asarray(features, np.float64).reshape(-1, np.shape(features)[-1])
     m, s = x.mean(0), x.std(0)
-    s = np.where(s < _STD_FLOOR, 1.0, s)
     i = 0
     for g, n in input_sizes(config.inputs, obs_size, action_size).items():
         if g in BOUNDED_INPUTS:
             m[i:i + n], s[i:i + n] = 0.0, 1.0
+        elif g == "final":
+            last = np.asarray(features, np.float64)[..., -1, i:i + n].reshape(-1, n)
+            m[i:i + n], s[i:i + n] = last.mean(0), last.std(0)
         i += n
+    s = np.where(s < _STD_FLOOR, 1.0, s)
     return {"in_mean": m.astype(np.float32), "in_std": s.astype(np.float32)}
 
 

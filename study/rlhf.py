@@ -196,6 +196,15 @@ def stage_label(cfg: RLHFConfig, dataset: Path, round_idx: int) -> Path:
     return out
 
 
+def reward_config(cfg: RLHFConfig) -> RewardTrainConfig:
+    """The reward trainer's config: the paper's variant fits the paper's classifier
+    (each trajectory "preferred or not", every input kept); the others ``cfg.reward``."""
+    if cfg.variant == "paper":
+        return dataclasses.replace(cfg.reward, mode="classifier", input_sparsity=0.0,
+                                   sparsity_grid=())
+    return cfg.reward
+
+
 def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Path],
                  out: Path) -> Path:
     """Train the preference reward on every round's data and labels so far."""
@@ -227,7 +236,7 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
         oracle.append(score_dataset(ds, score).total)  # for the raters' ceiling on held-out pairs
     stats = hand_step_stats(hand[0])
     result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
-                                all_labels, cfg.reward, hand_stats=stats,
+                                all_labels, reward_config(cfg), hand_stats=stats,
                                 oracle_scores=np.concatenate(oracle), log=_log)
     save_reward_model(out, result)
     m = result.metrics

@@ -504,3 +504,70 @@ def test_bad_model_options_name_the_cause(capsys) -> None:
                                                "cup_pos, gripper_pos"):
         trajectory_features(RewardModelConfig(inputs=("obs", "start")), obs,
                             np.zeros((4, T, ACT), np.float32))
+
+
+def _with_distractors(d: Any, extra: int, seed: int) -> Any:
+    """The synthetic data with ``extra`` observation dims of noise no rater looks at."""
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(size=d.obs.shape[:2] + (extra,))
+    return dataclasses.replace(d, obs=np.concatenate([d.obs, noise], axis=-1))
+
+
+def test_input_sparsity_prunes_inputs_the_rule_ignores() -> None:
+    """The group lasso shrinks the first-layer weights of inputs no label depends on far
+    more than those of the inputs the hidden score reads."""
+    from train.reward import input_penalty
+
+    d = _with_distractors(synthetic_preferences(300, horizon=T, obs_size=OBS, seed=5,
+                                                tie_fraction=0.0), 18, 5)
+    data = {"obs": d.obs, "actions": d.actions, "ids": d.traj_ids, "labels": d.labels,
+            "test": d.labels, "oracle": d.true_return}
+    model = dataclasses.replace(SMALL["model"], inputs=("obs",))
+    ratio = {}
+    for lam in (0.0, 0.1):
+        # Small batches: Adam shrinks an unused weight by about the learning rate a step.
+        r = fit(data, mode="bradley_terry", model=model, input_sparsity=lam, batch_size=8)
+        rows = np.linalg.norm(np.asarray(r.params.mlp["Dense_0"]["kernel"])[0], axis=-1)
+        ratio[lam] = rows[OBS:].mean() / rows[:OBS].mean()  # distractors / real inputs
+        assert r.metrics["train_accuracy"] > 0.7, (lam, r.metrics)
+    assert ratio[0.1] < 0.3 * ratio[0.0], ratio
+    pen = input_penalty(model, r.params.mlp)
+    assert pen.shape == (1,) and float(pen[0]) > 0
+
+
+def test_sparsity_grid_keeps_the_lowest_validation_loss(data) -> None:
+    grid = (0.0, 0.3)
+    r = fit(data, mode="bradley_terry", max_epochs=20, sparsity_grid=grid)
+    losses = r.metrics["sparsity_val_loss"]
+    assert sorted(losses) == ["0", "0.3"] and r.metrics["input_sparsity"] in grid
+    assert losses[f"{r.metrics['input_sparsity']:g}"] == min(losses.values())
+    assert r.config.sparsity_grid == grid and r.config.input_sparsity == r.metrics[
+        "input_sparsity"]
+    alone = fit(data, mode="bradley_terry", max_epochs=20,
+                input_sparsity=r.metrics["input_sparsity"])
+    assert alone.metrics["val_loss"] == pytest.approx(losses[f"{r.metrics['input_sparsity']:g}"])
+
+
+def test_final_group_is_the_end_state_on_the_last_step_only(data) -> None:
+    cfg = RewardModelConfig(inputs=("final",))
+    obs, act = data["obs"][:4], data["actions"][:4]
+    feats = np.asarray(trajectory_features(cfg, obs, act))
+    assert feats.shape == (4, T, OBS)
+    np.testing.assert_array_equal(feats[:, :-1], 0.0)
+    np.testing.assert_allclose(feats[:, -1], obs[:, -1], rtol=1e-6)
+
+
+def test_the_paper_variant_fits_the_papers_classifier(capsys) -> None:
+    """study.rlhf's paper variant trains the paper's classifier on every input; the
+    others get the trainer's defaults (Bradley-Terry with input sparsity)."""
+    from study import rlhf
+
+    paper = rlhf.reward_config(rlhf.RLHFConfig(variant="paper"))
+    assert (paper.mode, paper.input_sparsity, paper.sparsity_grid) == ("classifier", 0.0, ())
+    ours = rlhf.reward_config(rlhf.RLHFConfig(variant="finetune", stages=("reward",)))
+    assert ours == RewardTrainConfig() and ours.mode == "bradley_terry"
+    assert ours.input_sparsity > 0
+    for arg in ("--input_sparsity=-1", "--sparsity_grid=0,-0.1"):
+        assert main(["--dataset=x", arg]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "--sparsity_grid >= 0" in err and "\n" not in err, err

@@ -67,7 +67,7 @@ from train.reward.data import (
     split_pairs,
     synthetic_preferences,
 )
-from train.reward.loop import TrainResult, train_reward_model
+from train.reward.loop import TrainResult, input_penalty, train_reward_model
 from train.reward.metrics import (
     evaluate_preferences,
     member_evaluation,
@@ -92,7 +92,7 @@ __all__ = [
     "SyntheticPreferences", "synthetic_preferences",
     "member_evaluation", "out_of_fold_metrics", "pair_metrics", "oracle_accuracy",
     "evaluate_preferences", "plot_accuracy_curve",
-    "TrainResult", "train_reward_model",
+    "TrainResult", "train_reward_model", "input_penalty",
     "FORMAT_VERSION", "MODEL_JSON", "PARAMS_DIR", "METRICS_JSON", "CURVE_PNG",
     "save_reward_model", "load_reward_model",
     "main",

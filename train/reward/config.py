@@ -22,7 +22,11 @@ class RewardTrainConfig:
     labels: str = ""  # default: <dataset>/labels
     out: str = ""  # default: runs/reward_models/<dataset name>
     test_labels: str = ""  # optional extra held-out labels, reported as test_*
-    mode: str = "classifier"  # classifier (the paper) | bradley_terry (Christiano et al.)
+    # bradley_terry (Christiano et al.: P(a > b) = sigmoid(R_a - R_b), the pair's own
+    # likelihood) | classifier (the paper: each trajectory "preferred or not" alone).
+    # bench.reward_personas: with input_sparsity, Bradley-Terry learns rules about one
+    # quantity the classifier does not (docs/REWARD_MODEL.md).
+    mode: str = "bradley_terry"
     include_ties: bool = False
     model: RewardModelConfig = dataclasses.field(default_factory=RewardModelConfig)
     bootstrap: bool = False  # resample each member's training pairs (Christiano et al.)
@@ -38,6 +42,14 @@ class RewardTrainConfig:
     batch_size: int = 32  # pairs per minibatch
     max_epochs: int = 300
     patience: int = 30
+    # Group-lasso weight on each input feature's first-layer weights (train.reward.loop
+    # `input_penalty`): 0 off; larger keeps fewer inputs. The default is the best of
+    # 0, 0.01 and 0.03 on the test personas at 1000 preferences.
+    input_sparsity: float = 0.03
+    # Values of input_sparsity to choose from by cross-validation: one fit per value, the
+    # one with the lowest out-of-fold loss is kept (empty: input_sparsity as given). How
+    # strongly to prune inputs depends on the rule and the label count.
+    sparsity_grid: tuple[float, ...] = ()
     match_hand_scale: bool = True  # map the learned reward onto the hand-coded reward's stats
 
     def __post_init__(self) -> None:
@@ -51,8 +63,10 @@ class RewardTrainConfig:
         for name in ("batch_size", "max_epochs", "patience", "min_pairs"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if self.learning_rate <= 0 or self.weight_decay < 0:
-            raise ConfigError("--learning_rate must be > 0 and --weight_decay >= 0")
+        if (self.learning_rate <= 0 or self.weight_decay < 0 or self.input_sparsity < 0
+                or any(v < 0 for v in self.sparsity_grid)):
+            raise ConfigError("--learning_rate must be > 0, --weight_decay, "
+                              "--input_sparsity and --sparsity_grid >= 0")
 
     @property
     def folds(self) -> int:

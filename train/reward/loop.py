@@ -24,6 +24,7 @@ from models.reward_model import (
     NormStats,
     RewardFnLike,
     RewardModelConfig,
+    head_params,
     init_mlp,
     input_stats,
     member_scores_and_weights,
@@ -70,8 +71,16 @@ def _kernel_mask(params: Any) -> Any:
         lambda path, _: getattr(path[-1], "key", None) == "kernel", params)
 
 
+def input_penalty(cfg: RewardModelConfig, mlp: Any) -> Array:
+    """Each member's group lasso on its inputs ``[M]``: the sum over input features of
+    the L2 norm of the feature's first-layer weights. It drives whole inputs to zero, so
+    a rule about a few quantities is not explained by many that correlate with them."""
+    kernel = head_params(cfg, mlp)["Dense_0"]["kernel"]  # [M, F, H]
+    return jnp.sum(jnp.sqrt(jnp.sum(jnp.square(kernel), axis=-1) + 1e-12), axis=-1)
+
+
 def _make_epoch(cfg: RewardModelConfig, mode: str, optimizer: optax.GradientTransformation,
-                n_train: int, batch_size: int) -> Callable[..., Any]:
+                n_train: int, batch_size: int, sparsity: float = 0.0) -> Callable[..., Any]:
     """One jitted training epoch: shuffle, then ``lax.scan`` over minibatches of pairs."""
     loss_pair = LOSSES[mode]
     batch_size = min(batch_size, n_train)
@@ -86,6 +95,8 @@ def _make_epoch(cfg: RewardModelConfig, mode: str, optimizer: optax.GradientTran
         logits = jnp.sum(c * s, axis=-1)
         per = loss_pair(logits[:, :b], logits[:, b:], target[None, :])  # [M, B]
         member = jnp.sum(w * per, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1e-6)
+        if sparsity:
+            member = member + sparsity * input_penalty(cfg, mlp)
         return jnp.sum(member)  # members are independent: the sum's gradient is each's own
 
     @jax.jit
@@ -177,6 +188,11 @@ def train_reward_model(
       RewardModelError: unusable arrays or labels (missing trajectories, only ties,
         too few pairs to split), each naming the cause.
     """
+    if config.sparsity_grid:
+        return _choose_sparsity(
+            obs, actions, traj_ids, labels, config, hand=hand, hand_stats=hand_stats,
+            test_labels=test_labels, oracle_scores=oracle_scores, log=log, arrays=arrays,
+            warm_start=warm_start)
     t_start = time.perf_counter()
     say = log or (lambda _msg: None)
     obs = np.asarray(obs, np.float32)
@@ -228,7 +244,8 @@ def train_reward_model(
                             mask=_kernel_mask)
     opt_state = optimizer.init(mlp)
 
-    epoch_fn = _make_epoch(cfg, config.mode, optimizer, len(train_rows), config.batch_size)
+    epoch_fn = _make_epoch(cfg, config.mode, optimizer, len(train_rows), config.batch_size,
+                           config.input_sparsity)
     moments_fn = jax.jit(functools.partial(_trajectory_moments, cfg))
     data = (norm, feat_j, jnp.asarray(table.left), jnp.asarray(table.right),
             jnp.asarray(table.target), jnp.asarray(train_rows, jnp.int32),
@@ -334,6 +351,33 @@ def train_reward_model(
            else "") + f", {metrics['train_seconds']:.1f}s")
     return TrainResult(reward=reward, params=params, metrics=metrics, history=history,
                        config=config)
+
+
+def _choose_sparsity(obs: np.ndarray, actions: np.ndarray, traj_ids: Sequence[str],
+                     labels: Sequence[PreferenceLabel], config: RewardTrainConfig,
+                     **kw: Any) -> TrainResult:
+    """One fit per ``config.sparsity_grid`` value; the lowest validation loss wins.
+
+    Validation is out-of-fold (each member's own held-back fold) or the shared split, so
+    neither the held-out pairs nor ``test_labels`` take part in the choice.
+    """
+    say = kw.get("log") or (lambda _msg: None)
+    fits: dict[float, TrainResult] = {}
+    for value in config.sparsity_grid:
+        say(f"input_sparsity {value:g} (choosing from {list(config.sparsity_grid)})")
+        one = dataclasses.replace(config, input_sparsity=float(value), sparsity_grid=())
+        fits[float(value)] = train_reward_model(obs, actions, traj_ids, labels, one, **kw)
+    losses = {v: float(r.metrics.get("val_loss", np.inf)) for v, r in fits.items()}
+    chosen = min(losses, key=lambda v: (losses[v], v))
+    best = fits[chosen]
+    metrics = {**best.metrics, "input_sparsity": chosen,
+               "sparsity_val_loss": {f"{v:g}": loss for v, loss in losses.items()},
+               "train_seconds": sum(r.metrics["train_seconds"] for r in fits.values())}
+    say(f"input_sparsity {chosen:g} chosen (validation loss "
+        + ", ".join(f"{v:g}: {loss:.4f}" for v, loss in losses.items()) + ")")
+    return dataclasses.replace(best, metrics=metrics,
+                               config=dataclasses.replace(best.config,
+                                                          sparsity_grid=config.sparsity_grid))
 
 
 def _finite_arrays(arrays: Mapping[str, np.ndarray] | None,
