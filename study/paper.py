@@ -69,6 +69,7 @@ class PaperConfig:
     trials: int = 20  # the paper's evaluation
     eval_episodes: int = 1000
     render: bool = True  # frame strips and videos (needs MUJOCO_GL=egl)
+    video_episodes: int = 4  # episodes tiled in each policy's video (of the 4 kept)
     include_scripted: bool = True  # assess the scripted controller as a reference
     render_only: bool = False  # add strips/videos to a finished run, rewrite the report
     # Ratings per policy (the paper's panel was ~24 people: Table II shows the first 24
@@ -94,6 +95,8 @@ class PaperConfig:
         if max(self.trials, self.rated_episodes) > self.eval_episodes:
             raise cli.ConfigError("--trials and --rated_episodes must not exceed "
                                   "--eval_episodes")
+        if not 1 <= self.video_episodes <= 4:
+            raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
         unknown = set(self.policy_list) - set(TRAIN_ORDER)

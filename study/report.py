@@ -46,7 +46,8 @@ def render_media(cfg: Any, root: Path, results: dict[str, Any]) -> None:
         strip = root / layout.MEDIA / f"{name}_strip.png"
         video = root / layout.MEDIA / f"{name}.mp4"
         frame_strip(data["qpos"][0], data["goal_pos"][0], cfg.env, strip)
-        write_policy_video(data["qpos"], data["goal_pos"], cfg.env, video)
+        n = cfg.video_episodes
+        write_policy_video(data["qpos"][:n], data["goal_pos"][:n], cfg.env, video)
 
 
 def frame_strip(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig, path: Path,

@@ -27,7 +27,7 @@ TOY = [
     "--baseline_sac.min_replay_size=256", "--rlhf_sac.min_replay_size=256",
     "--finetune_sac.min_replay_size=256", "--oracle_sac.num_timesteps=1024",
     "--oracle_sac.num_evals=1", "--oracle_sac.min_replay_size=256",
-    "--pools=reweighted", "--pool_variant=rlhf_small",
+    "--pools=reweighted", "--pool_variant=rlhf_small", "--video_episodes=1",
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
             "rlhf_small_pool_reweighted", "scripted"}
@@ -69,6 +69,7 @@ def test_report_has_the_tables_and_figures(study):
     assert "<table>" in html and "<img" in html and "<video" in html
     for name in POLICIES:
         assert (root / "media" / f"{name}_strip.png").stat().st_size > 1000
+        assert (root / "media" / f"{name}.mp4").stat().st_size > 1000
     stats = json.loads((root / "results.json").read_text())["stats"]
     assert set(stats["table_one"]) == POLICIES - {"baseline"}
     # The study's wall-clock is the sum of the calls that trained, and the report
@@ -206,6 +207,8 @@ def test_rerun_continues_without_retraining(study, tmp_path):
 def test_paper_config_errors_name_the_problem(tmp_path):
     with pytest.raises(cli.ConfigError, match="--policies"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=baseline,magic"])
+    with pytest.raises(cli.ConfigError, match="--video_episodes"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--video_episodes=5"])
     # Ours fine-tunes a baseline: with none trained and none given it stops at once.
     with pytest.raises(cli.ConfigError, match="no finished baseline"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours"])
