@@ -4,3 +4,13 @@
 from common.process import set_defaults
 
 set_defaults()
+
+# Files whose module fixtures run a whole study or online loop go first: with the
+# suite split over workers by file (make test), the longest start at once instead of
+# last, so they do not set the wall-clock alone.
+FIRST = ("test_pipeline.py", "test_online.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))
