@@ -173,6 +173,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
           f"{ceiling_test:.3f} (pool expectation {expected:.3f}); per-trajectory ceiling "
           f"{traj_ceiling:.3f}")
     results = []
+    variants = [(m, x) for m in cfg.modes for x in cfg.sparsities]  # (mode, input_sparsity)
     for n in cfg.sizes:
         for seed in range(cfg.seeds):
             # Seed 0 trains on the first n pairs; other seeds on another random n of the
@@ -183,7 +184,7 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
             tr_labels = [lab for p in tr_pairs for lab in by_pair[p.pair_id]]
             tr = ds.subset(sorted({t for p in tr_pairs for t in (p.a, p.b)}))
             tr_oracle = np.asarray([by_id[t] for t in tr.ids])
-            for mode, lam in [(m, x) for m in cfg.modes for x in cfg.sparsities]:
+            for mode, lam in variants:
                 for ens in cfg.ensembles:
                     model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=ens,
                                               inputs=cfg.inputs)
@@ -207,11 +208,10 @@ def run_accuracy(cfg: BenchConfig) -> list[dict[str, Any]]:
                         "seconds": time.perf_counter() - t0,
                         "traj_accuracy": ev.get("traj_accuracy"), "traj_ceiling": traj_ceiling})
                     print(f"  {n} pairs {mode} l1={lam:g} x{ens} seed {seed}: val "
-                          f"{m['val_accuracy']:.3f} "
-                          f"test {ev['accuracy']:.3f}", flush=True)
+                          f"{m['val_accuracy']:.3f} test {ev['accuracy']:.3f}", flush=True)
     rows = []
     for n in cfg.sizes:
-        for mode, lam in [(m, x) for m in cfg.modes for x in cfg.sparsities]:
+        for mode, lam in variants:
             for ens in cfg.ensembles:
                 key = (n, mode, lam, ens)
                 rs = [r for r in results

@@ -222,6 +222,7 @@ def n_features(config: RewardModelConfig, obs_size: int, action_size: int) -> in
 
 def step_features(inputs: Sequence[str], ctx: Any) -> Array:
     """A step's raw features ``[..., F]`` from a ``RewardContext`` (any leading dims)."""
+    last = (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
 
     def group(g: str) -> Array:
         if g == "obs":
@@ -237,9 +238,9 @@ def step_features(inputs: Sequence[str], ctx: Any) -> Array:
         if g == "progress":
             return (ctx.step / ctx.horizon)[..., None]
         if g == "last":
-            return (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
+            return last
         if g == "final":
-            return ctx.next_obs * (ctx.step >= ctx.horizon - 1).astype(jnp.float32)[..., None]
+            return ctx.next_obs * last
         if g == "start":
             return jnp.concatenate([ctx.cup_pos - ctx.start_cup_pos,
                                     ctx.gripper_pos - ctx.start_gripper_pos], axis=-1)
@@ -401,14 +402,15 @@ def input_stats(config: RewardModelConfig, features: np.ndarray, obs_size: int,
     std 1 so they are centred, not blown up; bounded groups keep mean 0, std 1; the
     ``final`` group, zero but on the last step, takes its statistics from last steps.
     """
-    x = np.asarray(features, np.float64).reshape(-1, np.shape(features)[-1])
+    steps = np.asarray(features, np.float64)
+    x = steps.reshape(-1, steps.shape[-1])
     m, s = x.mean(0), x.std(0)
     i = 0
     for g, n in input_sizes(config.inputs, obs_size, action_size).items():
         if g in BOUNDED_INPUTS:
             m[i:i + n], s[i:i + n] = 0.0, 1.0
         elif g == "final":
-            last = np.asarray(features, np.float64)[..., -1, i:i + n].reshape(-1, n)
+            last = steps[..., -1, i:i + n].reshape(-1, n)
             m[i:i + n], s[i:i + n] = last.mean(0), last.std(0)
         i += n
     s = np.where(s < _STD_FLOOR, 1.0, s)

@@ -43,8 +43,8 @@ class RewardTrainConfig:
     max_epochs: int = 300
     patience: int = 30
     # Group-lasso weight on each input feature's first-layer weights (train.reward.loop
-    # `input_penalty`): 0 off; larger keeps fewer inputs. The default is the best of
-    # 0, 0.01 and 0.03 on the test personas at 1000 preferences.
+    # `input_penalty`): 0 off; larger keeps fewer inputs (docs/REWARD_MODEL.md: how the
+    # default was chosen).
     input_sparsity: float = 0.03
     # Values of input_sparsity to choose from by cross-validation: one fit per value, the
     # one with the lowest out-of-fold loss is kept (empty: input_sparsity as given). How
