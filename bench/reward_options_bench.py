@@ -26,7 +26,7 @@ import numpy as np
 from bench.reward_model_bench import NoHand
 from common import io
 from common.cli import ConfigError, parse_config
-from models.reward_model import RewardModelConfig
+from models.reward_model import STEP_INPUTS, RewardModelConfig
 from train.reward import RewardTrainConfig, synthetic_preferences, train_reward_model
 
 OPTIONS: dict[str, dict[str, Any]] = {
@@ -64,7 +64,9 @@ def run(cfg: BenchConfig) -> list[dict[str, Any]]:
                                       obs_size=cfg.obs_size, seed=seed, beta=cfg.beta,
                                       tie_fraction=0.0, judge=judge)
             for name, kw in OPTIONS.items():
-                model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=1, **kw)
+                # Synthetic data has observations and actions only.
+                model = RewardModelConfig(hidden_sizes=cfg.hidden_sizes, ensemble=1,
+                                          **{"inputs": STEP_INPUTS, **kw})
                 tc = RewardTrainConfig(mode="bradley_terry", model=model,
                                        learning_rate=cfg.learning_rate,
                                        max_epochs=cfg.max_epochs, patience=cfg.patience)

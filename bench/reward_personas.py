@@ -260,7 +260,8 @@ def run_persona(cfg: PersonaBenchConfig, setup: Setup, persona_name: str,
                 res = train_reward_model(
                     ds.arrays["obs"][keep], ds.arrays["actions"][keep],
                     [ids[i] for i in keep], labels, dataclasses.replace(vcfg, seed=int(seed)),
-                    hand_stats=hand, test_labels=test, oracle_scores=scores[keep], log=None)
+                    hand_stats=hand, test_labels=test, oracle_scores=scores[keep], log=None,
+                    arrays={k: v[keep] for k, v in ds.arrays.items()})
                 m = res.metrics
                 n_test = int(m["test_n_strict"])
                 acc = float(m["test_accuracy"])

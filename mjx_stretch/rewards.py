@@ -171,3 +171,47 @@ class HandCodedReward:
             "success": params["success_bonus"] * ctx.success,
         }
         return sum(terms.values()), terms
+
+
+def reach_potential(gripper_pos: jax.Array, cup_pos: jax.Array, ctx: RewardContext
+                    ) -> jax.Array:
+    """Phi = -|gripper - cup| / (start reach + start cup-goal distance): 0 touching the
+    cup, about -1/2 at the start; the normaliser is the raters' travel one."""
+    f32 = lambda x: jp.nan_to_num(jp.asarray(x, jp.float32))  # noqa: E731
+    start_cup = f32(ctx.start_cup_pos)
+    scale = (jp.linalg.norm(f32(ctx.start_gripper_pos) - start_cup)
+             + jp.linalg.norm(start_cup[:2] - f32(ctx.goal_pos)[:2]))
+    return -jp.linalg.norm(f32(gripper_pos) - f32(cup_pos)) / jp.maximum(scale, 0.1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReachShaping:
+    """``base``'s reward plus potential-based shaping towards the cup (Ng et al. 1999):
+    ``F = weight * (gamma * Phi(s') - Phi(s))`` with Phi `reach_potential`.
+
+    Why: a reward about how the cup is moved (the raters' score, a preference model)
+    pays nothing until the cup moves, so SAC may never find the cup. A potential-based
+    term guides exploration there without changing which policy is optimal (with
+    ``gamma`` SAC's discount), unlike a hand-coded blend, which also rewards its own
+    way of moving the cup. ``weight`` and ``gamma`` are params (data): 0 turns it off
+    in the same compiled step. Reported as the term ``shaping``.
+    """
+
+    base: RewardFn
+    gamma: float = 0.97
+    weight: float = 0.0
+
+    def init_params(self) -> dict[str, Any]:
+        return {"base": self.base.init_params(), "weight": jp.float32(self.weight),
+                "gamma": jp.float32(self.gamma)}
+
+    def __call__(self, params: dict[str, Any], ctx: RewardContext
+                 ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        reward, terms = self.base(params["base"], ctx)
+        if "shaping" in terms:
+            raise ValueError("the base reward already reports a term 'shaping'")
+        before = reach_potential(ctx.gripper_hist[..., 2, :], ctx.cup_pos_before, ctx)
+        after = reach_potential(ctx.gripper_pos, ctx.cup_pos, ctx)
+        shaping = params["weight"] * (params["gamma"] * after - before)
+        return reward + shaping, {**terms, "shaping": shaping}
+

@@ -93,7 +93,8 @@ class RewardModelConfig:
     ``architecture='segment'``, from a small transformer over the whole segment. Only
     the per-step MLP runs inside the env step. Defaults are the measured best
     (docs/REWARD_MODEL.md): ReLU, 5 members, mean of steps seeing obs, action, the
-    observation change, the previous action and its change, progress and the last step.
+    observation change, the previous action and its change, progress, the last step and
+    the scene (cup-goal distance, tilt, speeds, ...) along the way and at the end.
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)  # the per-step MLP's hidden layers
@@ -106,12 +107,12 @@ class RewardModelConfig:
     # Bound on the standardised inputs, so states far outside the labelled data (which a
     # policy optimising the learned reward will find) cannot drive extrapolation.
     input_clip: float = 10.0
-    # Feature groups of a step, in this order (INPUTS says what each is). The default
-    # adds to (o_t, a_t, o_{t+1} - o_t) what a viewer judges and one step cannot show:
-    # the previous action and its change, where the step is in the episode, the last
-    # step (bench.reward_personas: at or above the plain input on every persona).
+    # Feature groups of a step, in this order (INPUTS says what each is). The default:
+    # the step's own (STEP_INPUTS) and the scene a viewer judges, as it goes and as it
+    # ends (bench.reward_personas: a rule about one visible quantity is learned from
+    # far fewer labels when that quantity is one input; docs/REWARD_MODEL.md).
     inputs: tuple[str, ...] = ("obs", "action", "dobs", "prev_action", "daction", "progress",
-                               "last")
+                               "last", "scene", "scene_final")
     # mlp: the trajectory logit is the aggregation of the step scores. segment: a
     # transformer over the segment's steps re-weights them (Preference Transformer).
     architecture: str = "mlp"
@@ -195,23 +196,40 @@ INPUTS: Mapping[str, str] = {
     "start": "cup and gripper displacement from where the episode began [6]",
     "jerk": "gripper jerk, third difference of its positions g_{t+1}-3g_t+3g_{t-1}-g_{t-2} "
             "[3]",
+    "scene": "what a viewer of the video sees, as numbers (`SCENE_FEATURES`): cup-goal "
+             "distance, tilt, placed, held, lift, cup and gripper speed, command change "
+             "and size; a judgement of one of these is a weight on one input [9]",
+    "scene_final": "the scene's distance, tilt, placed, held and lift on the last step, "
+                   "zeros before: how it ends, one input each [5]",
 }
+# The `scene` group's columns, in order, and the subset `scene_final` repeats.
+SCENE_FEATURES = ("cup_goal_distance", "cup_tilt", "placed", "held", "cup_lift",
+                  "cup_speed", "gripper_speed", "command_change", "command_size")
+SCENE_FINAL_FEATURES = SCENE_FEATURES[:5]
+# What one step shows from the observations and actions alone (a dataset with no other
+# arrays, e.g. a synthetic one, can feed these): the default less the scene groups.
+STEP_INPUTS = ("obs", "action", "dobs", "prev_action", "daction", "progress", "last")
 # Groups already bounded in [0, 1] are not standardised: the rare `last` indicator would
 # become ~sqrt(T) and be clipped.
 BOUNDED_INPUTS = ("progress", "last")
+# Groups that are zero but on the last step take their statistics from last steps, so
+# the end state is standardised as end states vary, not shrunk by the zeros.
+LAST_STEP_INPUTS = ("final", "scene_final")
 # Dataset arrays (train/dataset.py layout) `context_from_arrays` reads besides obs and
 # actions, and those each group needs.
 CONTEXT_ARRAYS = ("cup_pos", "cup_up", "gripper_pos", "goal_pos", "grasped", "success")
+_SCENE_ARRAYS = ("cup_pos", "cup_up", "goal_pos", "gripper_pos", "grasped", "success")
 INPUT_ARRAYS: Mapping[str, tuple[str, ...]] = {
-    "start": ("cup_pos", "gripper_pos"), "jerk": ("gripper_pos",)}
+    "start": ("cup_pos", "gripper_pos"), "jerk": ("gripper_pos",),
+    "scene": _SCENE_ARRAYS, "scene_final": _SCENE_ARRAYS}
 
 
 def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[str, int]:
     """Width of each feature group, in order."""
     size = {"obs": obs_size, "action": action_size, "dobs": obs_size,
             "prev_action": action_size, "daction": action_size, "progress": 1, "last": 1,
-            "final": obs_size,
-            "start": 6, "jerk": 3}
+            "final": obs_size, "start": 6, "jerk": 3,
+            "scene": len(SCENE_FEATURES), "scene_final": len(SCENE_FINAL_FEATURES)}
     return {g: size[g] for g in inputs}
 
 
@@ -244,10 +262,37 @@ def step_features(inputs: Sequence[str], ctx: Any) -> Array:
         if g == "start":
             return jnp.concatenate([ctx.cup_pos - ctx.start_cup_pos,
                                     ctx.gripper_pos - ctx.start_gripper_pos], axis=-1)
+        if g == "scene":
+            return scene_features(ctx)
+        if g == "scene_final":
+            return scene_features(ctx)[..., :len(SCENE_FINAL_FEATURES)] * last
         h = ctx.gripper_hist  # jerk; rows: gripper at t-2, t-1, t
         return ctx.gripper_pos - 3 * h[..., 2, :] + 3 * h[..., 1, :] - h[..., 0, :]
 
     return jnp.concatenate([jnp.asarray(group(g), jnp.float32) for g in inputs], axis=-1)
+
+
+def scene_features(ctx: Any) -> Array:
+    """`SCENE_FEATURES` of a step ``[..., 9]``: the quantities a person judging the video
+    would name, each one column, so a rule about one of them is a weight on one input
+    (a linear reward over trajectory features, as in Sadigh et al. 2017).
+
+    Distance is horizontal, cup base to marker; tilt ``1 - cos`` of the cup's axis to
+    the vertical; lift the cup's height over its start; speeds are distances moved in
+    the step; the command change is the mean squared change of the action (0 on the
+    first step, which has no previous command) and the size its mean square.
+    """
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    dist = jnp.linalg.norm(ctx.cup_pos[..., :2] - ctx.goal_pos[..., :2], axis=-1)
+    tilt = 1.0 - ctx.cup_up[..., 2]
+    lift = ctx.cup_pos[..., 2] - ctx.start_cup_pos[..., 2]
+    cup_speed = jnp.linalg.norm(ctx.cup_pos - ctx.cup_pos_before, axis=-1)
+    grip_speed = jnp.linalg.norm(ctx.gripper_pos - ctx.gripper_hist[..., 2, :], axis=-1)
+    change = (jnp.mean(jnp.square(ctx.action - ctx.prev_action), axis=-1)
+              * (ctx.step > 0).astype(jnp.float32))
+    size = jnp.mean(jnp.square(ctx.action), axis=-1)
+    cols = (dist, tilt, ctx.success, ctx.grasped, lift, cup_speed, grip_speed, change, size)
+    return jnp.stack([f32(c) for c in cols], axis=-1)
 
 
 def _context_arrays(inputs: Sequence[str], obs: Any, actions: Any,
@@ -400,7 +445,7 @@ def input_stats(config: RewardModelConfig, features: np.ndarray, obs_size: int,
 
     Constant features (std below 1e-6: e.g. a goal that never moves in a dataset) get
     std 1 so they are centred, not blown up; bounded groups keep mean 0, std 1; the
-    ``final`` group, zero but on the last step, takes its statistics from last steps.
+    groups of ``LAST_STEP_INPUTS``, zero but on the last step, take theirs from last steps.
     """
     steps = np.asarray(features, np.float64)
     x = steps.reshape(-1, steps.shape[-1])
@@ -409,7 +454,7 @@ def input_stats(config: RewardModelConfig, features: np.ndarray, obs_size: int,
     for g, n in input_sizes(config.inputs, obs_size, action_size).items():
         if g in BOUNDED_INPUTS:
             m[i:i + n], s[i:i + n] = 0.0, 1.0
-        elif g == "final":
+        elif g in LAST_STEP_INPUTS:
             last = steps[..., -1, i:i + n].reshape(-1, n)
             m[i:i + n], s[i:i + n] = last.mean(0), last.std(0)
         i += n

@@ -79,6 +79,10 @@ class PaperConfig:
     ours_learned_weight: float = 1.0
     ours_rounds: int = 2
     oracle_scale: float = 100.0  # the oracle's reward: this x the per-step score
+    # The oracle's reach shaping (study.rlhf.RLHFConfig.shaping), in its reward units:
+    # the score pays nothing until the cup moves, and SAC on it alone never found the
+    # cup (BENCHMARKS.md, "The oracle"); potential-based, so the optimum is the score's.
+    oracle_shaping: float = 100.0
     # Other simulated pools (names, train/pools/ stems or files) that re-run
     # pool_variant from its labels on, and that rate every policy beside the default.
     pools: str = ""
@@ -227,6 +231,7 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
         eval_episodes=cfg.eval_episodes,
         rated_episodes=cfg.rated_episodes, oracle_scale=cfg.oracle_scale,
+        shaping=cfg.oracle_shaping if variant == "oracle" else 0.0,
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
         label=label, sac=sac_config(cfg, recipe or name),
         stages=("collect", "label", "reward", "sac"),

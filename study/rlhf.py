@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -79,6 +80,9 @@ class RLHFConfig:
     # learned from) and warn when the learned return rises while it falls.
     watch_gold: bool = True
     oracle_scale: float = 100.0  # oracle: reward = scale x per-step score (~1 a step)
+    # Potential-based shaping towards the cup (mjx_stretch.rewards.ReachShaping), in
+    # reward units: reaching the cup from the start pays about half of it. 0 is off.
+    shaping: float = 0.0
     stages: tuple[str, ...] = STAGES
     seed: int = 0
     eval_episodes: int = 1000
@@ -103,6 +107,8 @@ class RLHFConfig:
                                   "--rounds, --labels or --dataset")
         if not self.oracle_scale > 0:
             raise cli.ConfigError("--oracle_scale must be > 0")
+        if not (math.isfinite(self.shaping) and self.shaping >= 0):
+            raise cli.ConfigError(f"--shaping must be a finite weight >= 0, got {self.shaping}")
         unknown = [s for s in self.stages if s not in STAGES]
         if unknown:
             raise cli.ConfigError(f"--stages: unknown stage(s) {unknown} (known: {STAGES})")
@@ -235,9 +241,12 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
         hand.append(ds.arrays)
         oracle.append(score_dataset(ds, score).total)  # for the raters' ceiling on held-out pairs
     stats = hand_step_stats(hand[0])
+    # Every array the rounds share, for input groups that read more than obs and actions.
+    arrays = {k: np.concatenate([a[k] for a in hand]) for k in hand[0]
+              if all(k in a for a in hand)}
     result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
                                 all_labels, reward_config(cfg), hand_stats=stats,
-                                oracle_scores=np.concatenate(oracle), log=_log)
+                                oracle_scores=np.concatenate(oracle), log=_log, arrays=arrays)
     save_reward_model(out, result)
     m = result.metrics
     layout.mark_done(out, heldout_accuracy=m.get("heldout_accuracy"),
@@ -257,15 +266,19 @@ def gold_score(cfg: RLHFConfig) -> Any:
 
 def _watched(cfg: RLHFConfig, reward: Any, params: Any, pay: float = 0.0,
              watch: bool | None = None) -> CupPlacementEnv:
-    """The cup env paying ``reward`` (+ ``pay`` x the raters' score), reporting that
-    score as ``gold`` if ``watch`` (default ``cfg.watch_gold``): every env of one study
-    alike, so they share one program."""
+    """The cup env paying ``reward`` (+ ``pay`` x the raters' score) + ``cfg.shaping``'s
+    reach shaping, reporting that score as ``gold`` if ``watch`` (default
+    ``cfg.watch_gold``): every env of one study alike, so they share one program."""
+    from mjx_stretch.rewards import ReachShaping
+
     if cfg.watch_gold if watch is None else watch:
         from train.oracle import with_gold
 
         reward, params = with_gold(reward, params, gold_score(cfg), cfg.env.control_dt,
                                    pay=pay)
-    return CupPlacementEnv(cfg.env, reward_fn=reward, reward_params=params)
+    shaped = ReachShaping(reward, gamma=cfg.sac.discounting, weight=cfg.shaping)
+    params = {**shaped.init_params(), "base": params}
+    return CupPlacementEnv(cfg.env, reward_fn=shaped, reward_params=params)
 
 
 def learned_env(cfg: RLHFConfig, reward_model: Path) -> CupPlacementEnv:
@@ -286,11 +299,19 @@ def oracle_env(cfg: RLHFConfig) -> CupPlacementEnv:
     oracle runs the learned runs' compiled program."""
     from models.reward_model import with_blend
 
-    env = hand_coded_as_learned(cfg)
-    base = env.reward_fn.base if cfg.watch_gold else env.reward_fn
-    params = env.reward_params["base"] if cfg.watch_gold else env.reward_params
-    return _watched(cfg, base, with_blend(params, 0.0, 0.0), pay=cfg.oracle_scale,
-                    watch=True)
+    reward = _hand_as_learned(cfg)
+    return _watched(cfg, reward, with_blend(reward.init_params(), 0.0, 0.0),
+                    pay=cfg.oracle_scale, watch=True)
+
+
+def _hand_as_learned(cfg: RLHFConfig) -> Any:
+    from mjx_stretch.rewards import HandCodedReward
+    from models.reward_model import LearnedReward
+
+    obs_size = CupPlacementEnv(cfg.env).observation_size
+    return LearnedReward(cfg.reward.model, obs_size=obs_size, action_size=6,
+                         hand=HandCodedReward(cfg.env.reward), hand_weight=1.0,
+                         learned_weight=0.0)
 
 
 def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
@@ -300,13 +321,7 @@ def hand_coded_as_learned(cfg: RLHFConfig) -> CupPlacementEnv:
     parameter shapes as every learned reward of architecture ``cfg.reward.model``: a SAC
     trainer built on it also trains on any learned reward without compiling again.
     """
-    from mjx_stretch.rewards import HandCodedReward
-    from models.reward_model import LearnedReward
-
-    obs_size = CupPlacementEnv(cfg.env).observation_size
-    reward = LearnedReward(cfg.reward.model, obs_size=obs_size, action_size=6,
-                           hand=HandCodedReward(cfg.env.reward), hand_weight=1.0,
-                           learned_weight=0.0)
+    reward = _hand_as_learned(cfg)
     return _watched(cfg, reward, reward.init_params())
 
 
@@ -326,6 +341,7 @@ def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
                        extra_config={"reward_model": "oracle" if oracle else str(reward_model),
                                      "hand_weight": cfg.hand_weight,
                                      "learned_weight": cfg.learned_weight,
+                                     "shaping": cfg.shaping,
                                      "init_from": str(init_from) if init_from else None})
     layout.mark_done(out, env_steps=result.env_steps)
     return out, trainer

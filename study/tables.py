@@ -49,9 +49,11 @@ def policy_label(name: str) -> str:
 def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict[str, Any]]:
     paper = {"baseline": PAPER["success"]["baseline"], "rlhf_small": PAPER["success"][
         "rlhf_100"], "rlhf_large": PAPER["success"]["rlhf_1000"]}
-    base = results["baseline"]
-    b20 = base["trials"]["successes"], base["trials"]["n"]
-    bN = _count(base)
+    # A call that trained no baseline still reports its policies, without the tests.
+    base = results.get("baseline")
+    some = base or next(iter(results.values()))
+    b20 = some["trials"]["successes"], some["trials"]["n"]
+    bN = _count(some)
     header = ["policy", "paper (20 trials)", f"first {b20[1]} of the {bN[1]} episodes",
               f"{bN[1]} episodes (95% CI)",
               f"z-test vs baseline, {b20[1]} trials", f"z-test, {bN[1]}",
@@ -66,7 +68,7 @@ def table_one(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
                  f"{p_paper[0] / p_paper[1]:.0%}" if p_paper else "-",
                  f"{t['successes']}/{t['n']} = {t['successes'] / t['n']:.0%}",
                  f"{k / n:.1%} ({lo:.1%}-{hi:.1%})"]
-        if name == "baseline":
+        if name == "baseline" or base is None:
             cells += ["-", "-", "-"]
         else:
             z20 = two_proportion_z_test(*b20, t["successes"], t["n"])
@@ -96,7 +98,7 @@ def table_two(results: dict[str, Any]) -> tuple[list[str], list[list[str]], dict
     # ours, marked, and every rating of ours is a simulated rater's.
     paper = {"baseline": PAPER["humanness"]["baseline"], "rlhf_small": PAPER["humanness"][
         "rlhf"], "rlhf_large": PAPER["humanness"]["rlhf"]}
-    base = results["baseline"]["humanness"]["ratings"]
+    base = results["baseline"]["humanness"]["ratings"] if "baseline" in results else []
     panel = PAPER["humanness_raters"][1]  # the paper's ~24 raters
     header = ["policy", "paper, people: mean (sd)", "simulated raters: mean (sd), n",
               f"simulated raters, first {panel} (the paper's panel): mean (sd)",

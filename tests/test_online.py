@@ -21,7 +21,7 @@ import pytest
 
 from common import io
 from mjx_stretch.env import REWARD_INPUTS
-from models.reward_model import LearnedReward, RewardModelConfig
+from models.reward_model import STEP_INPUTS, LearnedReward, RewardModelConfig
 from train.dataset import Pair
 from train.labelling import load_label_dataset
 from train.labels import PreferenceLabel, append_records
@@ -118,7 +118,8 @@ def test_cli_bad_option_is_one_line_and_exit_2():
 
 def test_reward_refit_starts_from_the_warm_params():
     syn = synthetic_preferences(24, horizon=10, obs_size=5, seed=1)
-    cfg = RewardTrainConfig(model=RewardModelConfig(hidden_sizes=(8,), ensemble=2),
+    cfg = RewardTrainConfig(model=RewardModelConfig(hidden_sizes=(8,), ensemble=2,
+                                                         inputs=STEP_INPUTS),
                             heldout_fraction=0.0, max_epochs=1, patience=1,
                             learning_rate=1e-9)
     fresh = train_reward_model(syn.obs, syn.actions, syn.traj_ids, syn.labels, cfg, log=None)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
-from mjx_stretch.rewards import HandCodedReward, context_from_arrays
+from mjx_stretch.rewards import HandCodedReward, ReachShaping, context_from_arrays
 from mjx_stretch.rollout import dataset_arrays, make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
 from train.oracle import OracleReward, WithGold, with_gold
@@ -195,10 +195,48 @@ def test_oracle_env_shares_the_learned_runs_program_shapes():
     assert _reward_classes(learned.reward_fn) == _reward_classes(oracle.reward_fn)
     assert jax.tree.structure(learned.reward_params) == jax.tree.structure(
         oracle.reward_params)
-    assert float(learned.reward_params["pay"]) == 0.0
-    assert float(oracle.reward_params["pay"]) == cfg.oracle_scale
-    assert float(oracle.reward_params["base"].hand_weight) == 0.0
-    assert float(oracle.reward_params["base"].learned_weight) == 0.0
+    watched = lambda env: env.reward_params["base"]  # noqa: E731  (inside the shaping)
+    assert float(watched(learned)["pay"]) == 0.0
+    assert float(watched(oracle)["pay"]) == cfg.oracle_scale
+    assert float(watched(oracle)["base"].hand_weight) == 0.0
+    assert float(watched(oracle)["base"].learned_weight) == 0.0
+    # Shaping is data of the same program: off by default, on as configured.
+    assert float(oracle.reward_params["weight"]) == 0.0
+    shaped = rlhf.oracle_env(dataclasses.replace(cfg, shaping=50.0))
+    assert float(shaped.reward_params["weight"]) == 50.0
+    assert float(shaped.reward_params["gamma"]) == pytest.approx(cfg.sac.discounting)
+    assert jax.tree.structure(shaped.reward_params) == jax.tree.structure(
+        oracle.reward_params)
     pooled = dataclasses.replace(cfg, label=LabelSimConfig(pool="reweighted"))
-    gold = rlhf.hand_coded_as_learned(pooled).reward_params["gold"]
+    gold = watched(rlhf.hand_coded_as_learned(pooled))["gold"]
     assert float(gold["w_jerk"]) == 1.0 and float(gold["w_progress"]) == 0.5
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_reach_shaping_is_potential_based(rollout, gamma):
+    """F_t = w (gamma Phi(s_t+1) - Phi(s_t)): the discounted sum over an episode is
+    w (gamma^T Phi(s_T) - Phi(s_0)) whatever happened between (Ng et al.: the optimal
+    policy is unchanged), Phi is 0 at the cup and negative away from it, and weight 0
+    pays exactly the base reward."""
+    arrays, _, dt = rollout
+    ctx = context_from_arrays(arrays)
+    base = HandCodedReward()
+    shaped = ReachShaping(base, gamma=gamma, weight=3.0)
+    pay = jax.vmap(jax.vmap(shaped, in_axes=(None, 0)), in_axes=(None, 0))
+    r, terms = pay(shaped.init_params(), ctx)
+    r0, _ = jax.vmap(jax.vmap(base, in_axes=(None, 0)), in_axes=(None, 0))(
+        base.init_params(), ctx)
+    f = np.asarray(terms["shaping"], np.float64)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(r0) + f, rtol=1e-5, atol=1e-5)
+    grip, cup = arrays["gripper_pos"], arrays["cup_pos"]
+    scale = (np.linalg.norm(grip[:, 0] - cup[:, 0], axis=-1)
+             + np.linalg.norm(cup[:, 0, :2] - arrays["goal_pos"][:, :2], axis=-1))
+    phi = -np.linalg.norm(grip - cup, axis=-1) / np.maximum(scale, 0.1)[:, None]  # [N, T+1]
+    assert (phi <= 0).all() and phi.min() < -0.05
+    disc = gamma ** np.arange(T)
+    np.testing.assert_allclose((disc * f).sum(1), 3.0 * (gamma**T * phi[:, -1] - phi[:, 0]),
+                               rtol=1e-4, atol=1e-4)
+    off = ReachShaping(base, gamma=gamma)
+    r_off, _ = pay(off.init_params(), ctx)
+    np.testing.assert_array_equal(np.asarray(r_off), np.asarray(r0))
+

@@ -21,6 +21,7 @@ from common import io
 from mjx_stretch.rewards import RewardContext, context_shapes
 from models.reward_model import (
     INPUTS,
+    STEP_INPUTS,
     LearnedReward,
     RewardModelConfig,
     RewardModelError,
@@ -44,7 +45,9 @@ from train.reward import (
 )
 
 OBS, ACT, T = 6, 6, 10
-SMALL = dict(model=RewardModelConfig(hidden_sizes=(32, 32), ensemble=1), batch_size=32,
+# Synthetic data has observations and actions only: the step's own input groups.
+SMALL = dict(model=RewardModelConfig(hidden_sizes=(32, 32), ensemble=1, inputs=STEP_INPUTS),
+             batch_size=32,
              max_epochs=60, patience=15)
 
 
