@@ -30,16 +30,16 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-# Tests compile the same env programs many times over (and the study twice): a
-# compilation cache inside the repo (git-ignored, safe to delete) compiles each once.
+# Tests compile the same env programs many times over (and the study twice): the
+# commands' compilation cache (tests/conftest.py; README, "The compilation cache")
+# compiles each once, and a later run, in this checkout or another, skips them.
 # Compilation is mostly single-threaded, so TEST_WORKERS processes (pytest-xdist, one
 # test file each at a time, module fixtures shared within a file) keep the cores busy.
 TEST_WORKERS ?= 2
 test: $(VENV)/.installed
 	bash tests/browser_deps.sh
 	$(VENV)/bin/ruff check .
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(PY) -m pytest -q --durations=15 \
-	  -n $(TEST_WORKERS) --dist loadfile tests
+	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile tests
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

@@ -34,7 +34,7 @@ from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
 def held(env: CupPlacementEnv, seeds: int, hold_s: float) -> list[dict]:
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    starts = jax.jit(jax.vmap(lambda k: F.held_start(env, k)))(keys)
+    starts = F.held_starts(env, keys)
     settle = round(F.GRIP_SETTLE_S / env.config.control_dt)
     steps = round(hold_s / env.config.control_dt)
     rows = []
@@ -56,13 +56,12 @@ def held(env: CupPlacementEnv, seeds: int, hold_s: float) -> list[dict]:
 
 def sliding(env: CupPlacementEnv, seeds: int) -> list[dict]:
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-    build = jax.jit(jax.vmap(lambda k, v: F.parked_start(env, k, cup_vel=v)))
     ang = np.linspace(0, 2 * np.pi, seeds, endpoint=False)
     rows = []
     for speed in (0.1, 0.2, 0.3, 0.4, 0.5):
         vel = jp.asarray(np.stack([speed * np.cos(ang), speed * np.sin(ang), 0 * ang], -1),
                          jp.float32)
-        run = F.rollout(env, build(keys, vel), jp.zeros((seeds, 20, 6)))
+        run = F.rollout(env, F.parked_starts(env, keys, cup_vel=vel), jp.zeros((seeds, 20, 6)))
         qc = F.replay_in_c(env, run, configure=F.reference_settings)
         e = F.cup_energy(env, run.qpos, run.qvel)
         slid = lambda q: np.linalg.norm(  # noqa: E731
@@ -80,12 +79,12 @@ def sliding(env: CupPlacementEnv, seeds: int) -> list[dict]:
 
 def tilted(env: CupPlacementEnv, seeds: int) -> list[dict]:
     keys = jax.random.split(jax.random.PRNGKey(2), seeds)
-    build = jax.jit(jax.vmap(lambda k, q: F.parked_start(env, k, cup_quat=q)))
     az = jp.asarray(np.linspace(0, 2 * np.pi, seeds, endpoint=False), jp.float32)
     rows = []
     for tilt in (0.3, 0.45, 0.55, 0.6, 0.65, 0.8):
         quats = jax.vmap(lambda a, t=tilt: F.tilt_quat(jp.float32(t), a))(az)
-        run = F.rollout(env, build(keys, quats), jp.zeros((seeds, 20, 6)))
+        run = F.rollout(env, F.parked_starts(env, keys, cup_quat=quats),
+                        jp.zeros((seeds, 20, 6)))
         qc = F.replay_in_c(env, run, configure=F.reference_settings)
         up = lambda q: float((F.cup_up(env, q)[:, -1, 2] > 0.99).mean())  # noqa: E731
         rows.append({"tilt_rad": tilt, "upright_after": up(run.qpos),
@@ -99,8 +98,7 @@ def push(env: CupPlacementEnv, seeds: int) -> list[dict]:
     rows = []
     # The grasp point reaches down to 4.5 cm (lift at 0): the lowest push a robot makes.
     for h in (0.045, 0.05, 0.065, 0.08, 0.095):
-        run = F.rollout(env, jax.jit(jax.vmap(lambda k, h=h: F.push_start(env, k, h)))(keys),
-                        acts)
+        run = F.rollout(env, F.push_starts(env, keys, h), acts)
         qc = F.replay_in_c(env, run)
         tilt = np.degrees(np.arccos(np.clip(F.cup_up(env, run.qpos)[..., 2], -1, 1)))
         t0 = F.first_touch(env, run.qpos)

@@ -82,11 +82,17 @@ def _yaw_quat(yaw: jax.Array) -> jax.Array:
     return jp.stack([jp.cos(yaw / 2), 0.0, 0.0, jp.sin(yaw / 2)])
 
 
-def held_start(env: CupPlacementEnv, key: jax.Array) -> State:
-    """The cup centred between the open-by-a-millimetre fingers, well above the floor."""
+# A scenario's start is a reset, a layout of the scene (qpos, qvel from the reset's
+# data) and a forward pass. The reset and the forward pass are most of the compile
+# time, so the batched builders (`held_starts`, ...) compile them once per env and
+# only the small layout per scenario; the per-sample forms (`held_start`, ...) are
+# the same functions composed, for callers that trace a start inside their own program.
+Layout = Callable[..., tuple[jax.Array, jax.Array]]
+
+
+def _held_layout(env: CupPlacementEnv, key: jax.Array, d: mjx.Data
+                 ) -> tuple[jax.Array, jax.Array]:
     k = jax.random.split(key, 4)
-    state = env.reset(k[0])
-    d = state.pipeline_state
     lift = jax.random.uniform(k[1], minval=0.2, maxval=0.45)
     arm = jax.random.uniform(k[2], minval=0.05, maxval=0.3)
     finger = jp.float32(env._cup_radius + 0.001)
@@ -94,17 +100,17 @@ def held_start(env: CupPlacementEnv, key: jax.Array) -> State:
                        finger_l=finger, finger_r=finger)
     site = mjx.kinematics(env.mjx_model, d.replace(qpos=qpos)).site_xpos[env._grasp_site]
     yaw = jax.random.uniform(k[3], minval=-math.pi, maxval=math.pi)
-    qpos = _cup_qpos(env, qpos, site, _yaw_quat(yaw))
-    return _with_state(env, state, qpos, jp.zeros_like(d.qvel), env._joint_targets(qpos),
-                       jp.zeros_like(d.userdata))
+    return _cup_qpos(env, qpos, site, _yaw_quat(yaw)), jp.zeros_like(d.qvel)
 
 
-def parked_start(env: CupPlacementEnv, key: jax.Array, cup_yaw: jax.Array | None = None,
-                 cup_quat: jax.Array | None = None, cup_vel: jax.Array | None = None,
-                 lift: float = 0.9, arm: float = 0.0) -> State:
-    """The robot parked (lift high, arm in) and the cup upright at its reset position."""
-    state = env.reset(key)
-    d = state.pipeline_state
+def _held_reset_key(key: jax.Array) -> jax.Array:
+    return jax.random.split(key, 4)[0]
+
+
+def _parked_layout(env: CupPlacementEnv, key: jax.Array, d: mjx.Data,
+                   cup_yaw: jax.Array | None = None, cup_quat: jax.Array | None = None,
+                   cup_vel: jax.Array | None = None, lift: float = 0.9, arm: float = 0.0
+                   ) -> tuple[jax.Array, jax.Array]:
     qpos = _robot_qpos(env, d.qpos, lift=jp.float32(lift), arm=jp.float32(arm))
     c = env._cup_qadr
     pos = qpos[c:c + 3]
@@ -120,18 +126,16 @@ def parked_start(env: CupPlacementEnv, key: jax.Array, cup_yaw: jax.Array | None
     if cup_vel is not None:
         v = env._cup_vadr
         qvel = qvel.at[v:v + 3].set(cup_vel)
-    return _with_state(env, state, qpos, qvel, env._joint_targets(qpos),
-                       jp.zeros_like(d.userdata))
+    return qpos, qvel
 
 
-def push_start(env: CupPlacementEnv, key: jax.Array, height: float,
-               gap: float = 0.02) -> State:
-    """The closed gripper, its grasp point ``height`` above the floor, ``gap`` short of
-    the cup along the arm's line (the arm extends toward it)."""
-    state = parked_start(env, key)
-    d = state.pipeline_state
+def _push_layout(env: CupPlacementEnv, key: jax.Array, d: mjx.Data, height: float,
+                 gap: float = 0.02) -> tuple[jax.Array, jax.Array]:
+    """From a parked start's data ``d`` (its solver warm start is kept: the push after
+    touch is chaotic enough that the start's history shows in the C comparison)."""
+    qpos = d.qpos
     finger = jp.float32(0.0)
-    qpos = _robot_qpos(env, d.qpos, wrist_yaw=jp.float32(0.0), finger_l=finger,
+    qpos = _robot_qpos(env, qpos, wrist_yaw=jp.float32(0.0), finger_l=finger,
                        finger_r=finger, lift=jp.float32(0.3), arm=jp.float32(0.05))
     kin = mjx.kinematics(env.mjx_model, d.replace(qpos=qpos))
     site = kin.site_xpos[env._grasp_site]
@@ -143,9 +147,80 @@ def push_start(env: CupPlacementEnv, key: jax.Array, height: float,
     cup_xy = site[:2] + out[:2] * (tip + gap + env._cup_radius)
     c = env._cup_qadr
     pos = jp.array([cup_xy[0], cup_xy[1], env._cup_half_height])
-    qpos = _cup_qpos(env, qpos, pos, qpos[c + 3:c + 7])
-    return _with_state(env, state, qpos, jp.zeros_like(d.qvel), env._joint_targets(qpos),
-                       jp.zeros_like(d.userdata))
+    return _cup_qpos(env, qpos, pos, qpos[c + 3:c + 7]), jp.zeros_like(d.qvel)
+
+
+def _start(env: CupPlacementEnv, state: State, qpos: jax.Array, qvel: jax.Array) -> State:
+    """The reset ``state`` with this layout, servo targets at it, derived fields fresh."""
+    return _with_state(env, state, qpos, qvel, env._joint_targets(qpos),
+                       jp.zeros_like(state.pipeline_state.userdata))
+
+
+def _one(env: CupPlacementEnv, layout: Layout, reset_key: Callable[[jax.Array], jax.Array],
+         key: jax.Array, **kw) -> State:
+    state = env.reset(reset_key(key))
+    return _start(env, state, *layout(env, key, state.pipeline_state, **kw))
+
+
+@functools.lru_cache(maxsize=8)
+def _start_programs(env: CupPlacementEnv) -> tuple[Callable, Callable]:
+    return (jax.jit(jax.vmap(env.reset)),
+            jax.jit(jax.vmap(functools.partial(_start, env))))
+
+
+def _batch(env: CupPlacementEnv, layout: Layout, reset_key: Callable[[jax.Array], jax.Array],
+           keys: jax.Array, batched: dict | None = None, base: State | None = None,
+           **kw) -> State:
+    """Start states for ``keys`` [B] from a reset (or ``base``): ``batched`` layout
+    arguments have a leading B axis, ``kw`` are shared (static: one compile a value)."""
+    reset, place = _start_programs(env)
+    states = reset(jax.vmap(reset_key)(keys)) if base is None else base
+    lay = jax.jit(jax.vmap(lambda k, d, b: layout(env, k, d, **b, **kw)))
+    return place(states, *lay(keys, states.pipeline_state, batched or {}))
+
+
+def held_start(env: CupPlacementEnv, key: jax.Array) -> State:
+    """The cup centred between the open-by-a-millimetre fingers, well above the floor."""
+    return _one(env, _held_layout, _held_reset_key, key)
+
+
+def held_starts(env: CupPlacementEnv, keys: jax.Array) -> State:
+    """`held_start` for each of ``keys`` [B]."""
+    return _batch(env, _held_layout, _held_reset_key, keys)
+
+
+def parked_start(env: CupPlacementEnv, key: jax.Array, cup_yaw: jax.Array | None = None,
+                 cup_quat: jax.Array | None = None, cup_vel: jax.Array | None = None,
+                 lift: float = 0.9, arm: float = 0.0) -> State:
+    """The robot parked (lift high, arm in) and the cup upright at its reset position."""
+    return _one(env, _parked_layout, lambda k: k, key, cup_yaw=cup_yaw, cup_quat=cup_quat,
+                cup_vel=cup_vel, lift=lift, arm=arm)
+
+
+def parked_starts(env: CupPlacementEnv, keys: jax.Array, cup_yaw: jax.Array | None = None,
+                  cup_quat: jax.Array | None = None, cup_vel: jax.Array | None = None,
+                  lift: float = 0.9, arm: float = 0.0) -> State:
+    """`parked_start` for each of ``keys`` [B]; ``cup_yaw`` [B], ``cup_quat`` [B, 4],
+    ``cup_vel`` [B, 3] per start."""
+    per = {k: v for k, v in (("cup_yaw", cup_yaw), ("cup_quat", cup_quat),
+                             ("cup_vel", cup_vel)) if v is not None}
+    return _batch(env, _parked_layout, lambda k: k, keys, per, lift=lift, arm=arm)
+
+
+def push_start(env: CupPlacementEnv, key: jax.Array, height: float,
+               gap: float = 0.02) -> State:
+    """The closed gripper, its grasp point ``height`` above the floor, ``gap`` short of
+    the cup along the arm's line (the arm extends toward it)."""
+    state = parked_start(env, key)
+    return _start(env, state, *_push_layout(env, key, state.pipeline_state, height=height,
+                                            gap=gap))
+
+
+def push_starts(env: CupPlacementEnv, keys: jax.Array, height: float,
+                gap: float = 0.02) -> State:
+    """`push_start` for each of ``keys`` [B]."""
+    return _batch(env, _push_layout, lambda k: k, keys, base=parked_starts(env, keys),
+                  height=height, gap=gap)
 
 
 def _quat_up(quat: jax.Array) -> jax.Array:

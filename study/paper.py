@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -83,6 +84,9 @@ class PaperConfig:
     # the score pays nothing until the cup moves, and SAC on it alone never found the
     # cup (BENCHMARKS.md, "The oracle"); potential-based, so the optimum is the score's.
     oracle_shaping: float = 100.0
+    # Ours' reach shaping (same units as its hand-coded blend): with ours_hand_weight=0,
+    # the learned reward alone decides how the cup is moved.
+    ours_shaping: float = 0.0
     # Other simulated pools (names, train/pools/ stems or files) that re-run
     # pool_variant from its labels on, and that rate every policy beside the default.
     pools: str = ""
@@ -99,6 +103,10 @@ class PaperConfig:
         if max(self.trials, self.rated_episodes) > self.eval_episodes:
             raise cli.ConfigError("--trials and --rated_episodes must not exceed "
                                   "--eval_episodes")
+        for name in ("oracle_shaping", "ours_shaping"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise cli.ConfigError(f"--{name} must be a finite weight >= 0, got {value}")
         if not 1 <= self.video_episodes <= 4:
             raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
@@ -231,7 +239,8 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
         eval_episodes=cfg.eval_episodes,
         rated_episodes=cfg.rated_episodes, oracle_scale=cfg.oracle_scale,
-        shaping=cfg.oracle_shaping if variant == "oracle" else 0.0,
+        shaping=(cfg.oracle_shaping if variant == "oracle" else cfg.ours_shaping if is_ours
+                 else 0.0),
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
         label=label, sac=sac_config(cfg, recipe or name),
         stages=("collect", "label", "reward", "sac"),

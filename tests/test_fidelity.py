@@ -1,9 +1,10 @@
 """Physics fidelity: what the cup task needs of MJX, checked against MuJoCo's C engine.
 
-Every scenario runs through the env's own step (one compiled rollout shape for all of
-them) and, where a reference is needed, is replayed in the C engine with the same
-servo targets substep by substep: at the env's settings ("same") or at high accuracy
-(2 ms, 50 iterations; "reference").  bench/physics_fidelity.py runs the long versions.
+Every scenario runs through the env's own step (one compiled rollout shape, one compiled
+reset and start for all of them) and, where a reference is needed, is replayed in the C
+engine with the same servo targets substep by substep: at the env's settings ("same")
+or at high accuracy (2 ms, 50 iterations; "reference"). bench/physics_fidelity.py runs
+the long versions.
 """
 
 from __future__ import annotations
@@ -36,12 +37,12 @@ def _hold(motion: str, settle: int) -> jax.Array:
 
 @pytest.fixture(scope="module")
 def held_starts(env):
-    return jax.jit(jax.vmap(lambda k: F.held_start(env, k)))(_keys(0))
+    return F.held_starts(env, _keys(0))
 
 
 def test_free_space_motion_matches_c(env):
     """Random smooth actions, cup out of reach: robot joints agree with C to 2 mm."""
-    starts = jax.jit(jax.vmap(lambda k: F.parked_start(env, k, lift=0.7)))(_keys(1))
+    starts = F.parked_starts(env, _keys(1), lift=0.7)
     rng = np.random.default_rng(0)
     acts = np.clip(np.cumsum(rng.normal(0, 0.3, (B, T, 6)), axis=1), -1, 1)
     acts[..., 2] = np.abs(acts[..., 2])  # lift stays high, away from the cup
@@ -84,7 +85,7 @@ def test_sliding_cup_gains_no_energy(env):
     ang = np.linspace(0, 2 * np.pi, B, endpoint=False)
     vel = jp.asarray(np.stack([0.3 * np.cos(ang), 0.3 * np.sin(ang), 0 * ang], -1),
                      jp.float32)
-    starts = jax.jit(jax.vmap(lambda k, v: F.parked_start(env, k, cup_vel=v)))(_keys(2), vel)
+    starts = F.parked_starts(env, _keys(2), cup_vel=vel)
     run = F.rollout(env, starts, jp.zeros((B, T, 6)))
     e = F.cup_energy(env, run.qpos, run.qvel)
     assert ((e - e[:, :1]) < 5e-4).all()  # J: never 0.5 mJ above its start
@@ -105,7 +106,7 @@ def test_tilted_release_as_the_reference(env, tilt, rights_itself):
     above it, it falls; the C engine at high accuracy agrees."""
     az = jp.asarray(np.linspace(0, 2 * np.pi, B, endpoint=False), jp.float32)
     quats = jax.vmap(lambda a: F.tilt_quat(jp.float32(tilt), a))(az)
-    starts = jax.jit(jax.vmap(lambda k, q: F.parked_start(env, k, cup_quat=q)))(_keys(3), quats)
+    starts = F.parked_starts(env, _keys(3), cup_quat=quats)
     run = F.rollout(env, starts, jp.zeros((B, T, 6)))
     qc = F.replay_in_c(env, run, configure=F.reference_settings)
     for q in (run.qpos, qc):
@@ -119,7 +120,7 @@ def test_push_slides_the_cup_as_c_does(env, height):
     and at mid-height: it slides, barely tilts, and MJX follows the C engine for the
     second after touch (median within 10 mm: a cup that glances off the narrow closed
     gripper picks a side chaotically)."""
-    starts = jax.jit(jax.vmap(lambda k: F.push_start(env, k, height)))(_keys(4))
+    starts = F.push_starts(env, _keys(4), height)
     acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (B, T, 1))
     run = F.rollout(env, starts, acts)
     tilt = np.degrees(np.arccos(np.clip(F.cup_up(env, run.qpos)[..., 2], -1, 1)))

@@ -154,18 +154,24 @@ def test_stages_wrote_their_outputs(study):
 
 
 def test_oracle_gold_watch_and_other_pool(study):
-    """The oracle trains on the raters' score (its return is scale x its gold); every
-    SAC run logs gold; the pool re-run is labelled and rated by its pool; Table III and
-    the watch table are the results' numbers."""
+    """The oracle trains on the raters' score and the reach shaping (its return is
+    scale x its gold + its shaping), the learned runs on no shaping; every SAC run logs
+    gold; the pool re-run is labelled and rated by its pool; Table III and the watch
+    table are the results' numbers."""
     root, results = study
     for run in ("oracle", "oracle_ft"):
         cfg = json.loads((root / run / "rlhf_config.json").read_text())
         assert cfg["variant"] == "oracle" and not (root / run / "dataset").exists()
+        assert cfg["shaping"] == paper.PaperConfig().oracle_shaping > 0
         evals = [json.loads(ln) for ln in (root / run / "sac" / "metrics.jsonl").open()
                  if "eval/return" in ln]
         for r in evals:
-            assert r["eval/return"] == pytest.approx(cfg["oracle_scale"] * r["eval/reward/gold"],
-                                                     rel=1e-3, abs=1e-3)
+            assert r["eval/return"] == pytest.approx(
+                cfg["oracle_scale"] * r["eval/reward/gold"] + r["eval/reward/shaping"],
+                rel=1e-3, abs=1e-3)
+        assert any(r["eval/reward/shaping"] != 0 for r in evals)
+    for run in ("rlhf_large", "ours"):
+        assert json.loads((root / run / "rlhf_config.json").read_text())["shaping"] == 0
     ft = json.loads((root / "oracle_ft" / "sac" / "config.json").read_text())
     assert ft["extra"]["init_from"].endswith("baseline")
     for run in ("baseline", "rlhf_large/sac", "ours/sac", "rlhf_small_pool_reweighted/sac"):
