@@ -305,6 +305,7 @@ def oracle_env(cfg: RLHFConfig) -> CupPlacementEnv:
 
 
 def _hand_as_learned(cfg: RLHFConfig) -> Any:
+    """The study's reward class: a `LearnedReward` of ``cfg.reward.model`` blended (1, 0)."""
     from mjx_stretch.rewards import HandCodedReward
     from models.reward_model import LearnedReward
 
