@@ -218,10 +218,9 @@ LAST_STEP_INPUTS = ("final", "scene_final")
 # Dataset arrays (train/dataset.py layout) `context_from_arrays` reads besides obs and
 # actions, and those each group needs.
 CONTEXT_ARRAYS = ("cup_pos", "cup_up", "gripper_pos", "goal_pos", "grasped", "success")
-_SCENE_ARRAYS = ("cup_pos", "cup_up", "goal_pos", "gripper_pos", "grasped", "success")
 INPUT_ARRAYS: Mapping[str, tuple[str, ...]] = {
     "start": ("cup_pos", "gripper_pos"), "jerk": ("gripper_pos",),
-    "scene": _SCENE_ARRAYS, "scene_final": _SCENE_ARRAYS}
+    "scene": CONTEXT_ARRAYS, "scene_final": CONTEXT_ARRAYS}
 
 
 def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[str, int]:
@@ -277,7 +276,7 @@ def scene_features(ctx: Any) -> Array:
     would name, each one column, so a rule about one of them is a weight on one input
     (a linear reward over trajectory features, as in Sadigh et al. 2017).
 
-    Distance is horizontal, cup base to marker; tilt ``1 - cos`` of the cup's axis to
+    Distance is horizontal, cup centre to marker; tilt ``1 - cos`` of the cup's axis to
     the vertical; lift the cup's height over its start; speeds are distances moved in
     the step; the command change is the mean squared change of the action (0 on the
     first step, which has no previous command) and the size its mean square.
