@@ -173,15 +173,22 @@ class HandCodedReward:
         return sum(terms.values()), terms
 
 
-def reach_potential(gripper_pos: jax.Array, cup_pos: jax.Array, ctx: RewardContext
-                    ) -> jax.Array:
-    """Phi = -|gripper - cup| / (start reach + start cup-goal distance): 0 touching the
-    cup, about -1/2 at the start; the normaliser is the raters' travel one."""
+def reach_scale(ctx: RewardContext) -> jax.Array:
+    """The episode's start reach + start cup-goal distance (the raters' travel
+    normaliser), at least 0.1 m: one number per episode, so computed once per step."""
     f32 = lambda x: jp.nan_to_num(jp.asarray(x, jp.float32))  # noqa: E731
     start_cup = f32(ctx.start_cup_pos)
     scale = (jp.linalg.norm(f32(ctx.start_gripper_pos) - start_cup)
              + jp.linalg.norm(start_cup[:2] - f32(ctx.goal_pos)[:2]))
-    return -jp.linalg.norm(f32(gripper_pos) - f32(cup_pos)) / jp.maximum(scale, 0.1)
+    return jp.maximum(scale, 0.1)
+
+
+def reach_potential(gripper_pos: jax.Array, cup_pos: jax.Array, scale: jax.Array
+                    ) -> jax.Array:
+    """Phi = -|gripper - cup| / `reach_scale`: 0 touching the cup, about -1/2 at the
+    start."""
+    f32 = lambda x: jp.nan_to_num(jp.asarray(x, jp.float32))  # noqa: E731
+    return -jp.linalg.norm(f32(gripper_pos) - f32(cup_pos)) / scale
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,8 +217,9 @@ class ReachShaping:
         reward, terms = self.base(params["base"], ctx)
         if "shaping" in terms:
             raise ValueError("the base reward already reports a term 'shaping'")
-        before = reach_potential(ctx.gripper_hist[..., 2, :], ctx.cup_pos_before, ctx)
-        after = reach_potential(ctx.gripper_pos, ctx.cup_pos, ctx)
+        scale = reach_scale(ctx)
+        before = reach_potential(ctx.gripper_hist[..., 2, :], ctx.cup_pos_before, scale)
+        after = reach_potential(ctx.gripper_pos, ctx.cup_pos, scale)
         shaping = params["weight"] * (params["gamma"] * after - before)
         return reward + shaping, {**terms, "shaping": shaping}
 

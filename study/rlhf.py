@@ -226,25 +226,23 @@ def stage_reward(cfg: RLHFConfig, datasets: Sequence[Path], labels: Sequence[Pat
     from train.raters import score_dataset
 
     score = gold_score(cfg)
-    obs, actions, ids, all_labels, hand, oracle = [], [], [], [], [], []
+    ids, all_labels, rounds, oracle = [], [], [], []
     for r, (dpath, lpath) in enumerate(zip(datasets, labels, strict=True)):
         ds = load_dataset(dpath)
         # Round r's ids t00007 / p00003 become t{r}00007 / p{r}00003: unique across
         # rounds and still valid ids.
         renum = (lambda i, r=r: i[0] + str(r * 100000 + int(i[1:]))) if r else (lambda i: i)
-        obs.append(ds.arrays["obs"])
-        actions.append(ds.arrays["actions"])
         ids += [renum(t) for t in ds.ids]
         for lab in read_labels(lpath):
             all_labels.append(dataclasses.replace(
                 lab, pair_id=renum(lab.pair_id), left=renum(lab.left), right=renum(lab.right)))
-        hand.append(ds.arrays)
+        rounds.append(ds.arrays)
         oracle.append(score_dataset(ds, score).total)  # for the raters' ceiling on held-out pairs
-    stats = hand_step_stats(hand[0])
-    # Every array the rounds share, for input groups that read more than obs and actions.
-    arrays = {k: np.concatenate([a[k] for a in hand]) for k in hand[0]
-              if all(k in a for a in hand)}
-    result = train_reward_model(np.concatenate(obs), np.concatenate(actions), ids,
+    stats = hand_step_stats(rounds[0])
+    # Every array the rounds share: obs and actions, and those input groups may read.
+    arrays = {k: np.concatenate([a[k] for a in rounds]) for k in rounds[0]
+              if all(k in a for a in rounds)}
+    result = train_reward_model(arrays["obs"], arrays["actions"], ids,
                                 all_labels, reward_config(cfg), hand_stats=stats,
                                 oracle_scores=np.concatenate(oracle), log=_log, arrays=arrays)
     save_reward_model(out, result)

@@ -218,7 +218,7 @@ def test_reach_shaping_is_potential_based(rollout, gamma):
     w (gamma^T Phi(s_T) - Phi(s_0)) whatever happened between (Ng et al.: the optimal
     policy is unchanged), Phi is 0 at the cup and negative away from it, and weight 0
     pays exactly the base reward."""
-    arrays, _, dt = rollout
+    arrays = rollout[0]
     ctx = context_from_arrays(arrays)
     base = HandCodedReward()
     shaped = ReachShaping(base, gamma=gamma, weight=3.0)
