@@ -9,6 +9,7 @@ physics each step, so it is a pure function that vmaps over a batch.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jp
@@ -71,6 +72,12 @@ class ScriptedController:
         g = jp.where(holding, hold_grip, jp.where(done, 1.0, reach_grip))
 
         return grasp_point_action(env, state, e_xy, z_t, g, cfg.gain, rng, noise_std)
+
+
+def guide_policy(env: CupPlacementEnv) -> Callable[[State], jax.Array]:
+    """The controller without noise, as SAC's exploration guide (``SACConfig.guide_fraction``;
+    the trainer adds its own noise)."""
+    return ScriptedController(env).act
 
 
 def grasp_point_action(env: CupPlacementEnv, state: State, e_xy: jax.Array, z_t: jax.Array,

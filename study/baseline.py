@@ -24,6 +24,7 @@ import jax
 
 from common import cli, io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.scripted import guide_policy
 from study import layout
 from train import distributed as dist
 from train import run_dir as rd
@@ -123,7 +124,8 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
     run = Path(run)
     extra = {"preset": preset}
     print(f"[baseline] run directory {run}", flush=True)
-    trainer = trainer if trainer is not None else sac.make_trainer(env, cfg.sac)
+    trainer = trainer if trainer is not None else sac.make_trainer(
+        env, cfg.sac, guide=guide_policy(env))
     t0 = time.perf_counter()
     result = sac.train(
         env, cfg.sac, run, resume=bool(resume), trainer=trainer, watch_term=watch_term,

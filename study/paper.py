@@ -40,6 +40,7 @@ import numpy as np
 
 from common import cli, io
 from mjx_stretch.env import EnvConfig
+from mjx_stretch.scripted import guide_policy
 from study import layout
 from study.report import render_media, versions, write_report
 from train import run_dir as rd
@@ -190,7 +191,7 @@ def shared_trainer(cfg: PaperConfig) -> Any:
 
     env = rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env))
     try:
-        trainer = sac.make_trainer(env, cfg.rlhf_sac)
+        trainer = sac.make_trainer(env, cfg.rlhf_sac, guide=guide_policy(env))
         for other in (cfg.baseline_sac, cfg.finetune_sac):
             sac.check_trainer_fits(sac.reschedule(trainer, env, other), env, other)
     except ValueError as e:

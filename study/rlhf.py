@@ -49,6 +49,7 @@ import jax
 
 from common import cli, io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.scripted import guide_policy
 from study import layout
 from train import run_dir as rd
 from train import sac
@@ -333,7 +334,7 @@ def stage_sac(cfg: RLHFConfig, reward_model: Path, out: Path,
         return out, trainer
     oracle = cfg.variant == "oracle"
     env = oracle_env(cfg) if oracle else learned_env(cfg, reward_model)
-    trainer = trainer or sac.make_trainer(env, cfg.sac)
+    trainer = trainer or sac.make_trainer(env, cfg.sac, guide=guide_policy(env))
     resume = (out / rd.CONFIG_FILE).exists() and (out / rd.CHECKPOINT_DIR).is_dir()
     result = sac.train(env, cfg.sac, out, resume=resume, trainer=trainer,
                        init_from=init_from, watch_term="gold" if cfg.watch_gold else None,

@@ -140,3 +140,33 @@ def test_fine_tune_source_with_other_critic_width_is_refused(tmp_path):
     with pytest.raises(rd.RunDirError, match="critic_hidden_sizes"):
         _check_init_from(tmp_path, dataclasses.replace(source, critic_hidden_sizes=(32, 32)),
                          env)
+
+
+def test_guided_exploration_hands_over_from_the_guide_and_anneals_away():
+    """Each guided episode starts with the guide's actions for 1..T steps, then the
+    policy's; once guide_until steps are collected no new episode is guided."""
+    env = PointMassEnv()
+    ones = jnp.ones((env.action_size,), jnp.float32)
+    cfg = dataclasses.replace(sac.tiny_preset(), num_envs=4, batch_size=4, num_timesteps=64,
+                              num_evals=1, episode_length=8, guide_fraction=1.0,
+                              guide_until=10_000, guide_noise=0.0, max_replay_size=64)
+    with pytest.raises(ValueError, match="guide_fraction=1.0 needs a guide"):
+        sac.make_trainer(env, cfg)
+    with pytest.raises(ValueError, match="guide_fraction"):
+        dataclasses.replace(cfg, guide_fraction=1.5).validate()
+    trainer = sac.make_trainer(env, cfg, guide=lambda state: ones)
+    state = trainer.init(jax.random.PRNGKey(3), None)
+    first = np.asarray(state.guide)
+    assert np.all((first >= 1) & (first <= 8)) and len(set(first.tolist())) > 1
+    state, m = trainer.epoch(state, None)
+    assert 0.0 < float(m["train/guided"]) < 1.0
+    stored = jax.vmap(jax.vmap(trainer.replay.unravel))(state.replay.data[:8])
+    guided = np.all(np.asarray(stored.action) == 1.0, axis=-1)  # [t, env]
+    expect = np.arange(8)[:, None] < first[None, :]
+    np.testing.assert_array_equal(guided, expect)
+    # Annealed away: with guide_until already passed, no new episode is guided.
+    late = dataclasses.replace(cfg, guide_until=1)
+    trainer = sac.make_trainer(env, late, guide=lambda state: ones)
+    state = trainer.init(jax.random.PRNGKey(3), None)
+    state, _ = trainer.epoch(state, None)
+    assert int(np.sum(state.guide)) == 0

@@ -37,7 +37,7 @@ def _checkpoint_items(state: RunState, with_replay: bool) -> dict[str, Any]:
     }
     if with_replay:
         items["rollout"] = {"env_state": _nonempty(state.env_state),
-                            "replay": _nonempty(state.replay)}
+                            "replay": _nonempty(state.replay), "guide": state.guide}
     return items
 
 
@@ -56,7 +56,8 @@ def _restore_state(ckpts: rd.Checkpoints, state: RunState, with_replay: bool) ->
     if with_replay:
         out = out.replace(
             env_state=_fill_nonempty(state.env_state, restored["rollout"]["env_state"]),
-            replay=_fill_nonempty(state.replay, restored["rollout"]["replay"]))
+            replay=_fill_nonempty(state.replay, restored["rollout"]["replay"]),
+            guide=restored["rollout"]["guide"])
     return out
 
 

@@ -46,6 +46,16 @@ class SACConfig:
     # before bootstrapping with discounting**n; 1 is ordinary one-step SAC.
     n_step: int = 1
     normalize_observations: bool = True
+    # Guided exploration (jump-start RL, Uchendu et al. 2023): this share of training
+    # episodes begins under the caller's guide policy (make_trainer's ``guide``, e.g. a
+    # scripted controller) for a random number of steps before SAC's policy takes over,
+    # so the replay holds states SAC's own noise rarely reaches (a cup in the gripper).
+    # 0 turns it off. Evaluation never uses the guide.
+    guide_fraction: float = 0.0
+    # Env steps (all envs) over which the longest hand-over falls linearly from a whole
+    # episode to none, so the policy learns to finish, then to start, the task.
+    guide_until: int = 1_000_000
+    guide_noise: float = 0.1  # std of the Gaussian noise on the guide's actions
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64
@@ -100,6 +110,12 @@ class SACConfig:
             if not sizes or any(int(h) <= 0 for h in sizes):
                 problems.append(f"{name} must be one or more positive widths (got "
                                 f"{None if sizes is None else tuple(sizes)})")
+        if not (math.isfinite(self.guide_fraction) and 0.0 <= self.guide_fraction <= 1.0):
+            problems.append(f"guide_fraction must be in [0, 1] (got {self.guide_fraction})")
+        if self.guide_until <= 0:
+            problems.append(f"guide_until must be positive (got {self.guide_until})")
+        if not (math.isfinite(self.guide_noise) and self.guide_noise >= 0):
+            problems.append(f"guide_noise must be >= 0 (got {self.guide_noise})")
         if self.network_dtype not in ("float32", "bfloat16"):
             problems.append(f"network_dtype must be float32 or bfloat16 (got "
                             f"{self.network_dtype!r})")

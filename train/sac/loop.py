@@ -180,6 +180,7 @@ def train(
     init_from: str | Path | None = None,
     watch_term: str | None = None,
     watch_window: int = 3,
+    guide: Callable[[Any], Any] | None = None,
 ) -> TrainResult:
     """Train SAC on ``env`` (its current reward params) and return the policy.
 
@@ -197,10 +198,11 @@ def train(
     evaluation's record holds its episode sum (``eval/reward/<term>``), the curve
     plots it beside the return, and proxy rising while it falls over the last
     ``watch_window`` evaluations (`overoptimisation`) is printed and recorded as
-    ``warning/overoptimisation``.
+    ``warning/overoptimisation``.  ``guide``: the exploration guide of a trainer built
+    here (`make_trainer`).
     """
     t_start = time.perf_counter()
-    trainer = make_trainer(env, config) if trainer is None else reschedule(
+    trainer = make_trainer(env, config, guide=guide) if trainer is None else reschedule(
         trainer, env, config)
     cfg = trainer.config
     check_trainer_fits(trainer, env, config)

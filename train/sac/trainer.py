@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from brax.envs.wrappers import training as brax_wrappers
-from brax.training import acting, gradients
+from brax.training import gradients
 from brax.training.acme import running_statistics
 from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
@@ -68,6 +68,9 @@ class RunState:
     env_state: Any
     replay: ReplayState
     key: jax.Array
+    # [num_envs] int32: steps of each env's episode the guide still drives (all 0
+    # without guided exploration; see SACConfig.guide_fraction).
+    guide: jax.Array
 
 
 # --------------------------------------------------------------------------------------
@@ -222,7 +225,8 @@ def check_memory(env: Any, config: SACConfig, devices: Any = None,
 
 def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
                  replay_extras: tuple[str, ...] = (),
-                 relabel_fn: Callable[[PyTree, Any], jax.Array] | None = None) -> Trainer:
+                 relabel_fn: Callable[[PyTree, Any], jax.Array] | None = None,
+                 guide: Callable[[Any], jax.Array] | None = None) -> Trainer:
     """Build the jitted init/epoch/eval functions of SAC on ``env``.
 
     ``env`` is any unbatched brax ``Env``; it is wrapped here with brax's training
@@ -231,6 +235,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     ``extras['state_extras']``); with ``relabel_fn(reward_params, extras) -> reward``
     (one transition's) the trainer gets a ``relabel`` program that recomputes every
     stored reward, so a changed reward applies to the old experience too.
+    ``guide(state) -> action`` (one env's state, deterministic) drives the first steps
+    of a share of training episodes when ``config.guide_fraction > 0``.
     """
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("data",))
@@ -238,6 +244,10 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         config, episode_length=ro.resolve_episode_length(env, config.episode_length)
     )
     config.validate(len(devices))
+    guided = config.guide_fraction > 0
+    if guided and guide is None:
+        raise ValueError(f"guide_fraction={config.guide_fraction} needs a guide policy "
+                         "(make_trainer's guide=...): this caller has none")
     check_memory(env, config, devices, replay_extras)
     obs_size, act_size = env.observation_size, env.action_size
     if not isinstance(obs_size, int):
@@ -288,9 +298,21 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             lambda x: jax.lax.with_sharding_constraint(x, batch_sh)
             if x.ndim and x.shape[0] == E else x, tree)
 
+    def draw_guide(key: jax.Array, env_steps: jax.Array) -> jax.Array:
+        """Each env's guided steps for a new episode: with probability guide_fraction,
+        uniform in 1 .. the longest hand-over, which falls from T to 0 by guide_until."""
+        if not guided:
+            return jnp.zeros((E,), jnp.int32)
+        k_on, k_len = jax.random.split(key)
+        left = 1.0 - env_steps.astype(jnp.float32) / config.guide_until
+        longest = jnp.clip(jnp.ceil(T * left), 0, T).astype(jnp.int32)
+        steps = 1 + jnp.floor(jax.random.uniform(k_len, (E,)) * longest).astype(jnp.int32)
+        on = jax.random.uniform(k_on, (E,)) < config.guide_fraction
+        return jnp.where(on & (longest > 0), jnp.minimum(steps, longest), 0)
+
     # ---- init --------------------------------------------------------------------
     def init(key: jax.Array, reward_params: PyTree) -> RunState:
-        key, k_pol, k_q, k_env = jax.random.split(key, 4)
+        key, k_pol, k_q, k_env, k_guide = jax.random.split(key, 5)
         policy_params = networks.policy_network.init(k_pol)
         q_params = networks.q_network.init(k_q)
         log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
@@ -302,7 +324,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             normalizer=init_normalizer(obs_size), env_steps=zero, grad_steps=zero, epoch=zero,
         )
         env_state = shard_envs(wrapped_env(reward_params).reset(jax.random.split(k_env, E)))
-        return RunState(training=training, env_state=env_state, replay=replay.init(), key=key)
+        return RunState(training=training, env_state=env_state, replay=replay.init(), key=key,
+                        guide=draw_guide(k_guide, zero))
 
     # ---- one SGD step (brax's, with pmap_axis_name=None: XLA does the all-reduce) --
     def sgd_step(carry: tuple[TrainingState, jax.Array], batch: Transition):
@@ -328,13 +351,31 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
                   "alpha": jnp.exp(log_alpha)}
         return (ts, key), losses
 
+    # ---- one env step of every env: the policy's actions, or the guide's -------------
+    def actor_step(env: Any, state: RunState, key: jax.Array
+                   ) -> tuple[Any, Transition, jax.Array]:
+        ts, env_state = state.training, state.env_state
+        k_pol, k_noise = jax.random.split(key)
+        policy = make_policy((ts.normalizer, ts.policy_params), deterministic=False)
+        actions, _ = policy(env_state.obs, k_pol)
+        under_guide = state.guide > 0
+        if guided:
+            shown = jax.vmap(guide)(env_state)
+            shown = shown + config.guide_noise * jax.random.normal(k_noise, shown.shape)
+            actions = jnp.where(under_guide[:, None], jnp.clip(shown, -1.0, 1.0), actions)
+        nstate = env.step(env_state, actions)
+        tr = Transition(
+            observation=env_state.obs, action=actions, reward=nstate.reward,
+            discount=1 - nstate.done, next_observation=nstate.obs,
+            extras={"policy_extras": {}, "state_extras": {
+                k: nstate.info[k] for k in ("truncation", *replay_extras)}})
+        return nstate, tr, under_guide
+
     # ---- one training step: env step, insert, SGD -----------------------------------
     def train_step(env: Any, state: RunState, _: Any) -> tuple[RunState, dict[str, Any]]:
         ts = state.training
-        key, k_act, k_sample, k_sgd = jax.random.split(state.key, 4)
-        policy = make_policy((ts.normalizer, ts.policy_params), deterministic=False)
-        env_state, tr = acting.actor_step(env, state.env_state, policy, k_act,
-                                          extra_fields=("truncation", *replay_extras))
+        key, k_act, k_sample, k_sgd, k_guide = jax.random.split(state.key, 5)
+        env_state, tr, under_guide = actor_step(env, state, k_act)
         env_state = shard_envs(env_state)
         tr = tr._replace(reward=tr.reward.astype(jnp.float32),
                          discount=tr.discount.astype(jnp.float32))
@@ -365,7 +406,10 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         ts, losses = jax.lax.cond(warm, run_sgd, skip_sgd, ts)
 
         done = env_state.done.astype(jnp.float32)
+        guide_left = jnp.where(env_state.done > 0, draw_guide(k_guide, ts.env_steps),
+                               jnp.maximum(state.guide - 1, 0))
         step_m: dict[str, Any] = {
+            "train/guided": jnp.mean(under_guide.astype(jnp.float32)),
             "train/reward": jnp.mean(tr.reward),
             **{f"train/{k}": jnp.mean(v.astype(jnp.float32))
                for k, v in env_state.metrics.items()},
@@ -380,7 +424,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         bad["reward"] = jnp.any(~jnp.isfinite(tr.reward))
         bad["observation"] = jnp.any(~jnp.isfinite(tr.next_observation))
         step_m["bad"] = bad
-        return RunState(training=ts, env_state=env_state, replay=buf, key=key), step_m
+        return RunState(training=ts, env_state=env_state, replay=buf, key=key,
+                        guide=shard_envs(guide_left)), step_m
 
     # ---- one epoch -------------------------------------------------------------------
     def epoch(state: RunState, reward_params: PyTree) -> tuple[RunState, dict[str, Any]]:
@@ -422,6 +467,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         replay=ReplayState(data=NamedSharding(mesh, P(None, "data")), position=replicated,
                            size=replicated),
         key=replicated,
+        guide=batch_sh,
     )
     rollout = ro.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
                               config.deterministic_eval, mesh=mesh)
