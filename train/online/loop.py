@@ -52,6 +52,7 @@ from common.cli import ConfigError, to_dict
 from mjx_stretch.env import ACTION_NAMES, OBS_SIZE, REWARD_INPUTS, CupPlacementEnv
 from mjx_stretch.rewards import HandCodedReward
 from mjx_stretch.rollout import episode_success
+from mjx_stretch.scripted import guide_policy
 from models.reward_model import (
     LearnedReward,
     LearnedRewardParams,
@@ -192,7 +193,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     env = CupPlacementEnv(cfg.env, reward, params, record_reward_inputs=True)
     trainer = make_trainer(env, sac_cfg, replay_extras=(REWARD_INPUTS,),
                            relabel_fn=lambda p, extras: env.reward_from_inputs(
-                               p, extras[REWARD_INPUTS]))
+                               p, extras[REWARD_INPUTS]),
+                           guide=guide_policy(env))
     compile_s = trainer.precompile(params)
     query_rollout = collect.make_rollout(env, trainer.policy_fn, sac_deterministic=False)
     model_cfg = cfg.reward.model
