@@ -199,6 +199,9 @@ INPUTS: Mapping[str, str] = {
     "scene": "what a viewer of the video sees, as numbers (`SCENE_FEATURES`): cup-goal "
              "distance, tilt, placed, held, lift, cup and gripper speed, command change "
              "and size; a judgement of one of these is a weight on one input [9]",
+    "relative": "the scene's motions against the task's size (`RELATIVE_FEATURES`): the "
+                "cup's progress and its motion on the floor over its start distance to "
+                "the marker, the gripper's motion over reach plus carry [3]",
     "scene_final": "the scene's distance, tilt, placed, held and lift on the last step, "
                    "zeros before: how it ends, one input each [5]",
 }
@@ -206,6 +209,10 @@ INPUTS: Mapping[str, str] = {
 SCENE_FEATURES = ("cup_goal_distance", "cup_tilt", "placed", "held", "cup_lift",
                   "cup_speed", "gripper_speed", "command_change", "command_size")
 SCENE_FINAL_FEATURES = SCENE_FEATURES[:5]
+RELATIVE_FEATURES = ("cup_progress", "cup_motion", "cup_floor_motion", "gripper_motion",
+                     "cup_tips")
+# Floor on a start distance used to normalise (m): a cup starting on the marker.
+MIN_TASK_DISTANCE = 0.05
 # What one step shows from the observations and actions alone (a dataset with no other
 # arrays, e.g. a synthetic one, can feed these): the default less the scene groups.
 STEP_INPUTS = ("obs", "action", "dobs", "prev_action", "daction", "progress", "last")
@@ -220,7 +227,7 @@ LAST_STEP_INPUTS = ("final", "scene_final")
 CONTEXT_ARRAYS = ("cup_pos", "cup_up", "gripper_pos", "goal_pos", "grasped", "success")
 INPUT_ARRAYS: Mapping[str, tuple[str, ...]] = {
     "start": ("cup_pos", "gripper_pos"), "jerk": ("gripper_pos",),
-    "scene": CONTEXT_ARRAYS, "scene_final": CONTEXT_ARRAYS}
+    "scene": CONTEXT_ARRAYS, "scene_final": CONTEXT_ARRAYS, "relative": CONTEXT_ARRAYS}
 
 
 def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[str, int]:
@@ -228,7 +235,8 @@ def input_sizes(inputs: Sequence[str], obs_size: int, action_size: int) -> dict[
     size = {"obs": obs_size, "action": action_size, "dobs": obs_size,
             "prev_action": action_size, "daction": action_size, "progress": 1, "last": 1,
             "final": obs_size, "start": 6, "jerk": 3,
-            "scene": len(SCENE_FEATURES), "scene_final": len(SCENE_FINAL_FEATURES)}
+            "scene": len(SCENE_FEATURES), "scene_final": len(SCENE_FINAL_FEATURES),
+            "relative": len(RELATIVE_FEATURES)}
     return {g: size[g] for g in inputs}
 
 
@@ -263,6 +271,8 @@ def step_features(inputs: Sequence[str], ctx: Any) -> Array:
                                     ctx.gripper_pos - ctx.start_gripper_pos], axis=-1)
         if g == "scene":
             return scene_features(ctx)
+        if g == "relative":
+            return relative_features(ctx)
         if g == "scene_final":
             return scene_features(ctx)[..., :len(SCENE_FINAL_FEATURES)] * last
         h = ctx.gripper_hist  # jerk; rows: gripper at t-2, t-1, t
@@ -292,6 +302,24 @@ def scene_features(ctx: Any) -> Array:
     size = jnp.mean(jnp.square(ctx.action), axis=-1)
     cols = (dist, tilt, ctx.success, ctx.grasped, lift, cup_speed, grip_speed, change, size)
     return jnp.stack([f32(c) for c in cols], axis=-1)
+
+
+def relative_features(ctx: Any) -> Array:
+    """`RELATIVE_FEATURES` of a step ``[..., 3]``: how much of the task a step did, as a
+    viewer judges a motion against the distances the scene set (the cup's start distance
+    to the marker, the gripper's to the cup), not in metres.  A cup moves "on the floor"
+    while it is less than 1.5 cm above its start height.
+    """
+    flat = lambda a, b: jnp.linalg.norm(a[..., :2] - b[..., :2], axis=-1)  # noqa: E731
+    d0 = jnp.maximum(flat(ctx.start_cup_pos, ctx.goal_pos), MIN_TASK_DISTANCE)
+    reach = flat(ctx.start_gripper_pos, ctx.start_cup_pos)
+    progress = (flat(ctx.cup_pos_before, ctx.goal_pos) - flat(ctx.cup_pos, ctx.goal_pos)) / d0
+    on_floor = (ctx.cup_pos[..., 2] - ctx.start_cup_pos[..., 2] < 0.015).astype(jnp.float32)
+    motion = flat(ctx.cup_pos, ctx.cup_pos_before) / d0
+    grip = jnp.linalg.norm(ctx.gripper_pos - ctx.gripper_hist[..., 2, :], axis=-1)
+    tips = ((ctx.cup_up_before[..., 2] >= 0.5) & (ctx.cup_up[..., 2] < 0.5)).astype(jnp.float32)
+    return jnp.stack([progress, motion, on_floor * motion, grip / (reach + d0), tips],
+                     axis=-1).astype(jnp.float32)
 
 
 def _context_arrays(inputs: Sequence[str], obs: Any, actions: Any,

@@ -150,7 +150,12 @@ def test_people_labels_are_read_from_the_pages_store(tmp_path):
 def online(tmp_path_factory):
     """One tiny run, budget 6 (rounds of 4 then 2), with a trace counter on the reward."""
     out = tmp_path_factory.mktemp("online") / "run"
-    cfg = dataclasses.replace(oc.tiny(), out=str(out), label_budget=6, selection="entropy")
+    # Guided: SAC explores with the scripted guide and a quarter of each round's query
+    # episodes are the guide's (2 of 8).
+    tiny = oc.tiny()
+    cfg = dataclasses.replace(tiny, out=str(out), label_budget=6, selection="entropy",
+                              query_guided=0.25,
+                              sac=dataclasses.replace(tiny.sac, guide_fraction=0.5))
     traces: list[int] = []
     at_log: list[tuple[str, int]] = []
     original = LearnedReward.__call__
@@ -179,9 +184,16 @@ def test_loop_runs_end_to_end_within_the_budget(online):
         assert len(load_label_dataset(d, mode=None).pairs) == r["pairs_asked"]
         lines = (d / "labels" / "sim.jsonl").read_text().splitlines()
         assert len(lines) == r["pairs_asked"]  # one simulated label per asked pair
+        # Each asked episode names its source: the guide's rows are the round's first 2.
+        manifest = json.loads((d / "manifest.json").read_text())
+        rows = manifest["online"]["episode_rows"]
+        assert manifest["policy_sources"] == [
+            "scripted" if row < 2 else "sac" for row in rows]
+        assert r["episodes_guided"] == 2
     summary = json.loads((res.out / "summary.json").read_text())
     assert summary["final_true_score"] == pytest.approx(res.summary["final_true_score"])
     assert 0.0 <= summary["final_eval"]["success_rate"] <= 1.0
+    assert any(e.get("train/guided", 0) > 0 for e in res.epochs)  # SAC explored guided
 
 
 def test_reward_changes_never_retrace(online):

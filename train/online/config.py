@@ -47,6 +47,11 @@ class OnlineConfig:
     label_budget: int = 64  # pairs asked over the whole run; no round goes past it
     candidates: int = 128  # random candidate pairs per round, the selection's pool
     query_episodes: int = 32  # episodes of the current policy rolled out per round
+    # Share of each round's query episodes driven by the scripted controller with
+    # ``sac.guide_noise`` noise instead of the policy, so labels can compare the policy
+    # with carries it has not found yet (the guide ``sac.guide_fraction`` explores
+    # with); 0: the policy's own episodes only, as in Christiano et al. and PEBBLE.
+    query_guided: float = 0.0
     selection: str = "disagreement"  # uniform | disagreement | entropy (train.online.queries)
     labeller: str = "sim"  # sim: the simulated pool; people: the labelling page's store
     pool: str = "default"  # sim: default | bpref | oracle | train/pools/ stem | JSON file
@@ -69,6 +74,8 @@ class OnlineConfig:
                 problems.append(f"--{name} must be >= 1, got {getattr(self, name)}")
         if self.query_episodes < 2:
             problems.append(f"--query_episodes must be >= 2, got {self.query_episodes}")
+        if not 0.0 <= self.query_guided < 1.0:
+            problems.append(f"--query_guided must be in [0, 1), got {self.query_guided}")
         if self.decay < 0:
             problems.append(f"--decay must be >= 0, got {self.decay}")
         if self.candidates < self.pairs_per_round:

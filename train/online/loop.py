@@ -122,14 +122,18 @@ def _episode_seeds(seed: int, stream: int, n: int) -> np.ndarray:
 
 
 def rollout_episodes(rollout: Callable[..., dict[str, jax.Array]], seeds: np.ndarray,
-                     sac_params: Any) -> dict[str, np.ndarray]:
-    """Episodes of the SAC policy's own stochastic actions (no added noise), dataset
-    layout, one per seed (`train.collect.make_rollout`'s program, source ``sac``)."""
+                     sac_params: Any, guided: int = 0, guide_noise: float = 0.0
+                     ) -> dict[str, np.ndarray]:
+    """Episodes in dataset layout, one per seed (`train.collect.make_rollout`'s program):
+    the first ``guided`` by the scripted controller with ``guide_noise`` white noise, the
+    rest by the SAC policy's own stochastic actions (no added noise)."""
     n = len(seeds)
     keys = jp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    src = jp.full((n,), collect.SOURCES.index("sac"), jp.int32)
-    zero = jp.zeros((n,), jp.float32)
-    out = rollout(keys, src, zero, zero, sac_params)
+    by_guide = np.arange(n) < guided
+    src = jp.asarray(np.where(by_guide, collect.SOURCES.index("scripted"),
+                              collect.SOURCES.index("sac")), jp.int32)
+    std = jp.asarray(np.where(by_guide, guide_noise, 0.0), jp.float32)
+    out = rollout(keys, src, std, jp.zeros((n,), jp.float32), sac_params)
     return {k: np.asarray(v, np.float32) for k, v in out.items() if k not in _STALE_ARRAYS}
 
 
@@ -209,6 +213,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     epochs: list[dict[str, Any]] = []
     last_fit: RewardResult | None = None
     rng = np.random.default_rng([cfg.seed, 0x9E11])
+    # At least one episode of the policy's own, so each round still reports it.
+    n_guided = min(int(round(cfg.query_guided * cfg.query_episodes)), cfg.query_episodes - 1)
 
     def query_round(k: int) -> None:
         nonlocal params, state, last_fit
@@ -216,7 +222,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
         n_ask = q.pairs_in_round(k, cfg.pairs_per_round, cfg.decay,
                                  cfg.label_budget - data.pairs_asked)
         seeds = _episode_seeds(cfg.seed, k, cfg.query_episodes)
-        eps = rollout_episodes(query_rollout, seeds, policy_params(state))
+        eps = rollout_episodes(query_rollout, seeds, policy_params(state), n_guided,
+                               sac_cfg.guide_noise)
         t_roll = time.perf_counter() - t0
         cand = q.candidate_pairs(cfg.query_episodes, cfg.candidates, rng)
         member = np.asarray(logits_fn(params.mlp, params.norm, _reward_arrays(eps)))
@@ -231,7 +238,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
         round_dir = out / "queries" / f"round_{k:03d}"
         ds = make_dataset(arrays, {
             "name": round_dir.name, "seeds": [int(seeds[r]) for r in rows],
-            "policy_sources": ["sac"] * len(rows), "env_config": to_dict(cfg.env),
+            "policy_sources": ["scripted" if r < n_guided else "sac" for r in rows],
+            "env_config": to_dict(cfg.env),
             "online": {"round": k, "env_step": step, "selection": cfg.selection,
                        "episode_rows": rows}})
         save_dataset(ds, round_dir, overwrite=True)
@@ -265,14 +273,16 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
         relabel_fn, _ = trainer.compiled("relabel", state, params)
         state = relabel_fn(state, params)
         jax.block_until_ready(state.replay.data)
+        # The round's record describes the policy: its own episodes only.
         truth = score_arrays(eps, [traj_id(i) for i in range(len(seeds))], ScoreConfig(),
-                             cfg.env.control_dt).total
+                             cfg.env.control_dt).total[n_guided:]
+        own_success = episode_success(eps["success"], eps["done"])[n_guided:]
         rec = {"round": k, "env_step": step, "pairs_asked": len(pairs),
                "pairs_total": data.pairs_asked, "labels_total": len(data.labels),
                "labels_answered": sum(lab.label in ("left", "right") for lab in got),
                **q.summary(score, chosen), "refit": fit_note,
                "episodes_true_score": float(truth.mean()),
-               "episodes_success": float(episode_success(eps["success"], eps["done"]).mean()),
+               "episodes_success": float(own_success.mean()), "episodes_guided": n_guided,
                "time/rollout_s": t_roll, "time/label_s": t_label, "time/refit_s": t_fit,
                "time/relabel_s": time.perf_counter() - t3,
                "time/round_s": time.perf_counter() - t0}
@@ -302,6 +312,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
                                  seed=sac_cfg.seed * 100_003 + 7919 * (e + 1))
         epochs.append({"epoch": e + 1, "env_step": step, "train/sps": (step - start) / epoch_s,
                        "train/reward": float(m["train/reward"]),
+                       "train/guided": float(m["train/guided"]),
                        "loss/critic": float(m["critic_loss"]),
                        "eval/return": res.mean_return, "eval/success": res.success_rate,
                        "time/epoch_s": epoch_s})
