@@ -23,7 +23,7 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
   finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
   finished ours || rm -rf /tmp/runs/paper/assess/rlhf_large
-  for p in baseline rlhf_large ours oracle oracle_ft rlhf_small; do
+  for p in baseline rlhf_large ours oracle oracle_ft rlhf_small online_uniform online_disagreement; do
     if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
   done
   # Re-runs against other pools (ours_pool_*) follow ours, so ours is always listed

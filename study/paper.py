@@ -45,11 +45,16 @@ from study import layout
 from study.report import render_media, versions, write_report
 from train import run_dir as rd
 from train import sac
+from train.online import PRESETS as online_presets
+from train.online import OnlineConfig
 
 # The 100-preference run goes last: it matters least, so a run cut short by a time
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
 # so does the oracle's fine-tuning.
-TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_small")
+TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_small",
+               "online_uniform", "online_disagreement")
+# Online preference learning (train.online) by query rule, at the large label budget.
+ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement"}
 # How each policy is made: (pairs field of PaperConfig or None, study.rlhf variant,
 # fine-tunes the baseline).
 RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
@@ -65,7 +70,8 @@ class PaperConfig:
     # What this call trains and assesses, trained in the order of TRAIN_ORDER whatever
     # the order here. A study can be split over several calls (machines with a time
     # limit per command) that share one run root: a later call keeps what exists.
-    policies: str = "baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small"
+    policies: str = ("baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small,online_uniform,"
+                     "online_disagreement")
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -99,6 +105,9 @@ class PaperConfig:
     # The oracle from scratch (its fine-tuning runs finetune_sac).
     oracle_sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     collect_batch: int = 50
+    # The online runs' config (train.online); each run sets its out, selection, the
+    # study's env and the label budget (large_pairs pairs, as rlhf_large and ours).
+    online: OnlineConfig = dataclasses.field(default_factory=online_presets["cpu"])
 
     def __post_init__(self) -> None:
         if max(self.trials, self.rated_episodes) > self.eval_episodes:
@@ -119,6 +128,8 @@ class PaperConfig:
         if self.pool_variant not in RECIPES:
             raise cli.ConfigError(f"--pool_variant must be one of {tuple(RECIPES)}, got "
                                   f"{self.pool_variant!r}")
+        if any(p in ONLINE for p in self.policy_list):
+            self.online_config("online_check", Path("."))  # its errors, before training
         from train.raters import NAMED_POOLS, pool_file
 
         for pool in self.pool_list:
@@ -133,6 +144,12 @@ class PaperConfig:
     @property
     def pool_list(self) -> tuple[str, ...]:
         return tuple(p.strip() for p in self.pools.split(",") if p.strip())
+
+    def online_config(self, name: str, root: Path) -> OnlineConfig:
+        """The config of online run ``name`` (a key of `ONLINE`) under ``root``."""
+        return dataclasses.replace(self.online, out=str(root / name),
+                                   selection=ONLINE.get(name, "disagreement"), env=self.env,
+                                   label_budget=self.large_pairs)
 
     def pool_runs(self) -> dict[str, str]:
         """Run name -> pool of each re-run against another pool."""
@@ -150,6 +167,10 @@ def cpu_config() -> PaperConfig:
         eval_episodes=64, rated_episodes=12, trials=20,
         baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
         rlhf_sac=tiny, finetune_sac=tiny, oracle_sac=tiny, ours_rounds=1,
+        # Two rounds of 16 pairs (the budget, large_pairs, cuts the second).
+        online=dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=4_096,
+                                   pairs_per_round=16, query_episodes=32,
+                                   final_episodes=32),
         # Re-runs against other pools are two more RLHF runs: the GPU preset's; the
         # pipeline test covers one at toy size.
         pools="",
@@ -169,6 +190,7 @@ def gpu_config() -> PaperConfig:
         # The upper bound trains as long as the baseline it is compared with.
         oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
+        online=online_presets["gpu"](),
     )
 
 
@@ -260,6 +282,27 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     return out, trainer
 
 
+def run_online(cfg: PaperConfig, root: Path, name: str) -> Path:
+    """Train online policy ``name`` (`ONLINE`) into ``root/name``; its final policy is
+    ``root/name/sac``. An unfinished one (online runs do not resume) is set aside."""
+    from train.online.loop import run_online as online_loop
+
+    out = root / name
+    if layout.is_done(out):
+        _log(f"{name}: {out} finished before, kept")
+        return out
+    if out.exists():
+        aside = out.with_name(f"{name}.unfinished-{io.stamp()}")
+        out.rename(aside)
+        _log(f"{name}: an unfinished run was set aside as {aside}; starting over")
+    ocfg = cfg.online_config(name, root)
+    _log(f"{name}: online, {ocfg.label_budget} pairs chosen {ocfg.selection}, "
+         f"{ocfg.num_epochs} rounds at most")
+    online_loop(ocfg, log=_log)
+    layout.mark_done(out)
+    return out
+
+
 def sac_config(cfg: PaperConfig, recipe: str) -> sac.SACConfig:
     """The SAC config a policy of `RECIPES` trains with."""
     _, variant, from_baseline = RECIPES[recipe]
@@ -269,6 +312,9 @@ def sac_config(cfg: PaperConfig, recipe: str) -> sac.SACConfig:
 
 def labels_used(run: Path) -> int:
     """Preferences an RLHF run asked for (all rounds; 0 for the oracle and baseline)."""
+    online = run / "summary.json"
+    if online.exists():
+        return int(json.loads(online.read_text())["pairs_asked"])
     path = run / layout.RLHF_CONFIG_FILE
     if not path.exists():
         return 0
@@ -383,7 +429,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             assess(assessor, {"baseline": baseline}, root)
         programs: dict[str, Any] = {}
         # Re-runs against other pools follow their variant: a call that trains it.
-        todo = [(p, p, "") for p in TRAIN_ORDER[1:] if p in wanted] + [
+        todo = [(p, p, "") for p in TRAIN_ORDER[1:] if p in wanted and p in RECIPES] + [
             (name, cfg.pool_variant, pool) for name, pool in pool_runs.items()
             if cfg.pool_variant in wanted]
         for name, recipe, pool in todo:
@@ -398,6 +444,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                             programs, recipe, pool)
             if not from_baseline:
                 trainer = t
+            assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
+        for name in (p for p in TRAIN_ORDER if p in ONLINE and p in wanted):
+            run_online(cfg, root, name)
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {

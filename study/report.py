@@ -143,7 +143,8 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
                 shutil.copyfile(src, dst)
                 figures.append((f"{policy_label(name)}: {label}", dst))
     t1h, t1r, t1s = table_one(results)
-    order = ["baseline", "scripted", "oracle", "oracle_ft", "rlhf_large", "ours"]
+    order = ["baseline", "scripted", "oracle", "oracle_ft", "rlhf_large", "ours",
+             "online_uniform", "online_disagreement"]
     t3h, t3r, t3s = table_iii(results, order + sorted(n for n in results if "_pool_" in n))
     watch = sac_evaluations(runs)
     toh, tor = table_overoptimisation(watch)

@@ -33,6 +33,8 @@ POLICY_LABELS = {
     "scripted": "Scripted pick-and-place (reference, not learned)",
     "oracle": "Oracle: SAC on the raters' hidden score (diagnostic upper bound)",
     "oracle_ft": "Oracle as fine-tuning of the baseline (diagnostic upper bound)",
+    "online_uniform": "Online RLHF, pairs of the policy's own episodes chosen uniformly",
+    "online_disagreement": "Online RLHF, pairs chosen by the ensemble's disagreement",
 }
 
 

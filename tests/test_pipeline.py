@@ -28,9 +28,14 @@ TOY = [
     "--finetune_sac.min_replay_size=256", "--oracle_sac.num_timesteps=1024",
     "--oracle_sac.num_evals=1", "--oracle_sac.min_replay_size=256",
     "--pools=reweighted", "--pool_variant=rlhf_small", "--video_episodes=1",
+    # Online: two rounds (6 then 4 pairs: the budget is large_pairs) over 1024 steps.
+    "--online.sac.num_timesteps=1024", "--online.query_every=512",
+    "--online.sac.min_replay_size=256", "--online.sac.eval_episodes=8",
+    "--online.pairs_per_round=6", "--online.query_episodes=8", "--online.candidates=16",
+    "--online.final_episodes=8",
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
-            "rlhf_small_pool_reweighted", "scripted"}
+            "online_uniform", "online_disagreement", "rlhf_small_pool_reweighted", "scripted"}
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +45,8 @@ def study(tmp_path_factory):
                 "--policies=baseline,rlhf_large,ours", *TOY])
     assert not (root / "paper" / "rlhf_small").exists()
     results = paper.main(["--preset=cpu", f"--run_root={root}",
-                          "--policies=rlhf_small,oracle,oracle_ft", *TOY])
+                          "--policies=rlhf_small,oracle,oracle_ft,online_uniform,"
+                          "online_disagreement", *TOY])
     return root / "paper", results
 
 
@@ -76,7 +82,8 @@ def test_report_has_the_tables_and_figures(study):
     # names the machine that trained.
     timing = json.loads((root / "timing.json").read_text())
     assert [c["policies"] for c in timing["calls"]] == [
-        ["baseline", "rlhf_large", "ours"], ["rlhf_small", "oracle", "oracle_ft"]]
+        ["baseline", "rlhf_large", "ours"],
+        ["rlhf_small", "oracle", "oracle_ft", "online_uniform", "online_disagreement"]]
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
@@ -197,6 +204,21 @@ def test_oracle_gold_watch_and_other_pool(study):
     assert by[(tables.policy_label("oracle"), "default")][
         "success (95% CI), episodes"].startswith(f"{s['success_rate']:.1%} (")
     assert "Overoptimisation watch" in md and len(_md_table(md, "Overoptimisation watch")) >= 6
+
+
+def test_online_runs_are_assessed_at_the_large_budget(study):
+    """Both online rules train to the large label budget, their final policy is a SAC run
+    the assessor loaded, and Table III has their rows with the labels they used."""
+    root, results = study
+    md = (root / "report.md").read_text()
+    t3 = {r["variant"]: r for r in _md_table(md, "Table III") if r["rated by"] == "default"}
+    for name, rule in paper.ONLINE.items():
+        summary = json.loads((root / name / "summary.json").read_text())
+        assert summary["selection"] == rule and summary["pairs_asked"] == 10
+        assert results[name]["labels_used"] == 10
+        assert results[name]["policy"].endswith(f"{name}/sac")
+        assert (root / name / "sac" / "config.json").exists()
+        assert t3[tables.policy_label(name)]["labels used"] == "10"
 
 
 def test_rerun_continues_without_retraining(study, tmp_path):

@@ -68,11 +68,13 @@ from train.online.config import OnlineConfig
 from train.raters import ScoreConfig, label_pairs, resolve_pool, score_arrays
 from train.reward import TrainResult as RewardResult
 from train.reward import hand_step_stats, save_reward_model, train_reward_model
-from train.sac import Trainer, make_trainer, policy_params
+from train.sac import Trainer, make_trainer, policy_params, save_policy_run
 
 # Dataset arrays the query rollouts record that the reward refit does not need to see
 # as a reward term: the learned term was computed with the env's initial params.
 _STALE_ARRAYS = ("reward_learned",)
+# Where a run keeps its final policy (a SAC run directory).
+POLICY_DIR = "sac"
 
 
 @dataclasses.dataclass
@@ -348,6 +350,9 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     if last_fit is not None:
         save_reward_model(out / "reward_model", dataclasses.replace(
             last_fit, reward=reward, params=params), plot=False)
+    # The final policy as a SAC run directory: evaluation and the study load it.
+    save_policy_run(out / POLICY_DIR, env, trainer, state,
+                    {"command": "train.online", "selection": cfg.selection})
     io.write_json(out / "summary.json", summary)
     log(f"online: done, {data.pairs_asked} pairs; final policy's true score "
         f"{summary['final_true_score']:.2f}, eval success {final_eval.success_rate:.2f}, "

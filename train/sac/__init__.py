@@ -46,7 +46,14 @@ from __future__ import annotations
 
 from train.sac.checkpoint import check_source_run, load_policy
 from train.sac.config import PRESETS, SACConfig, cpu_preset, gpu_preset, tiny_preset
-from train.sac.loop import NonFiniteError, TrainResult, overoptimisation, run_description, train
+from train.sac.loop import (
+    NonFiniteError,
+    TrainResult,
+    overoptimisation,
+    run_description,
+    save_policy_run,
+    train,
+)
 from train.sac.networks import (
     PolicyFn,
     init_normalizer,
@@ -77,4 +84,5 @@ __all__ = [
     "check_memory", "steps_per_epoch", "reschedule", "check_trainer_fits", "policy_params",
     "check_source_run", "load_policy",
     "NonFiniteError", "TrainResult", "run_description", "train", "overoptimisation",
+    "save_policy_run",
 ]

@@ -66,6 +66,24 @@ def run_description(env: Any, config: SACConfig, extra: Mapping[str, Any] | None
 _RESUME_KEYS = ("sac", "env", "env_type", "env_config_type", "observation_size", "action_size")
 
 
+def save_policy_run(run_dir: str | Path, env: Any, trainer: Trainer, state: RunState,
+                    extra_config: Mapping[str, Any] | None = None) -> Path:
+    """A run directory (config.json and one checkpoint, no replay) for a state trained
+    outside `train`, e.g. by the online loop, so `load_policy`, evaluation and the study
+    read it as they read any SAC run.  Refuses a directory that already holds a run."""
+    run = Path(run_dir)
+    if (run / rd.CONFIG_FILE).exists():
+        raise rd.RunDirError(f"{run} already holds a run; pick a new directory")
+    run.mkdir(parents=True, exist_ok=True)
+    io.write_json(run / rd.CONFIG_FILE, run_description(env, trainer.config, extra_config))
+    ckpts = rd.Checkpoints(run, max_to_keep=1)
+    try:
+        ckpts.save(int(state.training.env_steps), _checkpoint_items(state, False))
+    finally:
+        ckpts.close()
+    return run
+
+
 def _eval_record(trainer: Trainer, state: RunState, reward_params: PyTree, epoch: int) -> dict:
     cfg = trainer.config
     res = trainer.evaluation(policy_params(state), reward_params, cfg.eval_episodes,
