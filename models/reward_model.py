@@ -108,11 +108,13 @@ class RewardModelConfig:
     # policy optimising the learned reward will find) cannot drive extrapolation.
     input_clip: float = 10.0
     # Feature groups of a step, in this order (INPUTS says what each is). The default:
-    # the step's own (STEP_INPUTS) and the scene a viewer judges, as it goes and as it
-    # ends (bench.reward_personas: a rule about one visible quantity is learned from
-    # far fewer labels when that quantity is one input; docs/REWARD_MODEL.md).
-    inputs: tuple[str, ...] = ("obs", "action", "dobs", "prev_action", "daction", "progress",
-                               "last", "scene", "scene_final")
+    # what a viewer judges, as it goes, as it ends and against the task's size, with
+    # the time and the command change, not the raw observation (bench.reward_personas
+    # and the pool bench: a rule about one visible quantity is learned from far fewer
+    # labels when that quantity is one input; docs/REWARD_MODEL.md). A judgement of
+    # something the scene leaves out needs the raw groups (obs, action, dobs, ...).
+    inputs: tuple[str, ...] = ("scene", "scene_final", "relative", "progress", "last",
+                               "daction")
     # mlp: the trajectory logit is the aggregation of the step scores. segment: a
     # transformer over the segment's steps re-weights them (Preference Transformer).
     architecture: str = "mlp"
@@ -161,8 +163,8 @@ class RewardModelConfig:
     def from_json(cls, d: Mapping[str, Any]) -> RewardModelConfig:
         """Inverse of :meth:`to_json`; refuses unknown keys so a newer file is not misread.
 
-        A file written before ``inputs`` existed says ``use_next_obs``: true is the
-        default inputs, false ``(obs, action)``, the same model either way.
+        A file written before ``inputs`` existed says ``use_next_obs``: true is
+        ``(obs, action, dobs)``, false ``(obs, action)``, the same model either way.
         """
         kw = dict(d)
         if "use_next_obs" in kw and "inputs" not in kw:
@@ -214,7 +216,7 @@ RELATIVE_FEATURES = ("cup_progress", "cup_motion", "cup_floor_motion", "gripper_
 # Floor on a start distance used to normalise (m): a cup starting on the marker.
 MIN_TASK_DISTANCE = 0.05
 # What one step shows from the observations and actions alone (a dataset with no other
-# arrays, e.g. a synthetic one, can feed these): the default less the scene groups.
+# arrays, e.g. a synthetic one, can feed these).
 STEP_INPUTS = ("obs", "action", "dobs", "prev_action", "daction", "progress", "last")
 # Groups already bounded in [0, 1] are not standardised: the rare `last` indicator would
 # become ~sqrt(T) and be clipped.
