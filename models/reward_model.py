@@ -202,8 +202,9 @@ INPUTS: Mapping[str, str] = {
              "distance, tilt, placed, held, lift, cup and gripper speed, command change "
              "and size; a judgement of one of these is a weight on one input [9]",
     "relative": "the scene's motions against the task's size (`RELATIVE_FEATURES`): the "
-                "cup's progress and its motion on the floor over its start distance to "
-                "the marker, the gripper's motion over reach plus carry [3]",
+                "cup's progress, its motion and its motion on the floor over its start "
+                "distance to the marker, the gripper's motion over reach plus carry, and "
+                "1 on the step the cup tips over [5]",
     "scene_final": "the scene's distance, tilt, placed, held and lift on the last step, "
                    "zeros before: how it ends, one input each [5]",
 }
@@ -215,6 +216,10 @@ RELATIVE_FEATURES = ("cup_progress", "cup_motion", "cup_floor_motion", "gripper_
                      "cup_tips")
 # Floor on a start distance used to normalise (m): a cup starting on the marker.
 MIN_TASK_DISTANCE = 0.05
+# A cup less than this above its start height (m) is on the floor; one whose axis has
+# cos(tilt) below TIPPED_COS (tilt > 60 deg) has tipped over.
+FLOOR_MARGIN = 0.015
+TIPPED_COS = 0.5
 # What one step shows from the observations and actions alone (a dataset with no other
 # arrays, e.g. a synthetic one, can feed these).
 STEP_INPUTS = ("obs", "action", "dobs", "prev_action", "daction", "progress", "last")
@@ -307,19 +312,21 @@ def scene_features(ctx: Any) -> Array:
 
 
 def relative_features(ctx: Any) -> Array:
-    """`RELATIVE_FEATURES` of a step ``[..., 3]``: how much of the task a step did, as a
+    """`RELATIVE_FEATURES` of a step ``[..., 5]``: how much of the task a step did, as a
     viewer judges a motion against the distances the scene set (the cup's start distance
-    to the marker, the gripper's to the cup), not in metres.  A cup moves "on the floor"
-    while it is less than 1.5 cm above its start height.
+    to the marker, the gripper's to the cup), not in metres, and whether the cup tipped
+    over on this step (`FLOOR_MARGIN`, `TIPPED_COS`).
     """
     flat = lambda a, b: jnp.linalg.norm(a[..., :2] - b[..., :2], axis=-1)  # noqa: E731
     d0 = jnp.maximum(flat(ctx.start_cup_pos, ctx.goal_pos), MIN_TASK_DISTANCE)
     reach = flat(ctx.start_gripper_pos, ctx.start_cup_pos)
     progress = (flat(ctx.cup_pos_before, ctx.goal_pos) - flat(ctx.cup_pos, ctx.goal_pos)) / d0
-    on_floor = (ctx.cup_pos[..., 2] - ctx.start_cup_pos[..., 2] < 0.015).astype(jnp.float32)
+    on_floor = (ctx.cup_pos[..., 2] - ctx.start_cup_pos[..., 2] < FLOOR_MARGIN).astype(
+        jnp.float32)
     motion = flat(ctx.cup_pos, ctx.cup_pos_before) / d0
     grip = jnp.linalg.norm(ctx.gripper_pos - ctx.gripper_hist[..., 2, :], axis=-1)
-    tips = ((ctx.cup_up_before[..., 2] >= 0.5) & (ctx.cup_up[..., 2] < 0.5)).astype(jnp.float32)
+    tips = ((ctx.cup_up_before[..., 2] >= TIPPED_COS) & (ctx.cup_up[..., 2] < TIPPED_COS)
+            ).astype(jnp.float32)
     return jnp.stack([progress, motion, on_floor * motion, grip / (reach + d0), tips],
                      axis=-1).astype(jnp.float32)
 

@@ -47,6 +47,7 @@ from train import run_dir as rd
 from train import sac
 from train.online import PRESETS as online_presets
 from train.online import OnlineConfig
+from train.online.loop import SUMMARY_FILE as ONLINE_SUMMARY
 
 # The 100-preference run goes last: it matters least, so a run cut short by a time
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
@@ -128,8 +129,9 @@ class PaperConfig:
         if self.pool_variant not in RECIPES:
             raise cli.ConfigError(f"--pool_variant must be one of {tuple(RECIPES)}, got "
                                   f"{self.pool_variant!r}")
-        if any(p in ONLINE for p in self.policy_list):
-            self.online_config("online_check", Path("."))  # its errors, before training
+        online = [p for p in self.policy_list if p in ONLINE]
+        if online:
+            self.online_config(online[0], Path("."))  # its errors, before training
         from train.raters import NAMED_POOLS, pool_file
 
         for pool in self.pool_list:
@@ -148,7 +150,7 @@ class PaperConfig:
     def online_config(self, name: str, root: Path) -> OnlineConfig:
         """The config of online run ``name`` (a key of `ONLINE`) under ``root``."""
         return dataclasses.replace(self.online, out=str(root / name),
-                                   selection=ONLINE.get(name, "disagreement"), env=self.env,
+                                   selection=ONLINE[name], env=self.env,
                                    label_budget=self.large_pairs)
 
     def pool_runs(self) -> dict[str, str]:
@@ -312,7 +314,7 @@ def sac_config(cfg: PaperConfig, recipe: str) -> sac.SACConfig:
 
 def labels_used(run: Path) -> int:
     """Preferences an RLHF run asked for (all rounds; 0 for the oracle and baseline)."""
-    online = run / "summary.json"
+    online = run / ONLINE_SUMMARY
     if online.exists():
         return int(json.loads(online.read_text())["pairs_asked"])
     path = run / layout.RLHF_CONFIG_FILE

@@ -73,8 +73,9 @@ from train.sac import Trainer, make_trainer, policy_params, save_policy_run
 # Dataset arrays the query rollouts record that the reward refit does not need to see
 # as a reward term: the learned term was computed with the env's initial params.
 _STALE_ARRAYS = ("reward_learned",)
-# Where a run keeps its final policy (a SAC run directory).
+# Where a run keeps its final policy (a SAC run directory), and its final record.
 POLICY_DIR = "sac"
+SUMMARY_FILE = "summary.json"
 
 
 @dataclasses.dataclass
@@ -353,7 +354,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     # The final policy as a SAC run directory: evaluation and the study load it.
     save_policy_run(out / POLICY_DIR, env, trainer, state,
                     {"command": "train.online", "selection": cfg.selection})
-    io.write_json(out / "summary.json", summary)
+    io.write_json(out / SUMMARY_FILE, summary)
     log(f"online: done, {data.pairs_asked} pairs; final policy's true score "
         f"{summary['final_true_score']:.2f}, eval success {final_eval.success_rate:.2f}, "
         f"reward agreement {summary['final_reward_agreement']}; {summary['time/total_s']:.0f} s"

@@ -360,9 +360,14 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         actions, _ = policy(env_state.obs, k_pol)
         under_guide = state.guide > 0
         if guided:
-            shown = jax.vmap(guide)(env_state)
-            shown = shown + config.guide_noise * jax.random.normal(k_noise, shown.shape)
-            actions = jnp.where(under_guide[:, None], jnp.clip(shown, -1.0, 1.0), actions)
+            def guided_actions(policy_actions: jax.Array) -> jax.Array:
+                shown = jax.vmap(guide)(env_state)
+                shown = shown + config.guide_noise * jax.random.normal(k_noise, shown.shape)
+                return jnp.where(under_guide[:, None], jnp.clip(shown, -1.0, 1.0),
+                                 policy_actions)
+
+            # The guide runs only while some env is under it (none after guide_until).
+            actions = jax.lax.cond(jnp.any(under_guide), guided_actions, lambda a: a, actions)
         nstate = env.step(env_state, actions)
         tr = Transition(
             observation=env_state.obs, action=actions, reward=nstate.reward,
