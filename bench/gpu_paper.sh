@@ -21,9 +21,18 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
   # Keep what was assessed; redo the rest. Trajectory arrays do not travel, and ours
   # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
+  # So does ours at another label budget (ours_p<n>) on the paper's run at that budget.
   finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
-  finished ours || rm -rf /tmp/runs/paper/assess/rlhf_large
-  for p in baseline rlhf_large ours oracle oracle_ft rlhf_small online_uniform online_disagreement; do
+  # Every policy of the GPU preset, and the paper's run each fine-tune at a budget
+  # starts from (ours:rlhf_large ours_p50:rlhf_small ...).
+  all=$(python -c "from study import paper as p; c = p.gpu_config(); print(*c.policy_list)")
+  sources=$(python -c "from study import paper as p; c = p.gpu_config(); print(*(
+    f'{n}:{p.paper_run_at(c, p.recipe_of(n)[1] or c.large_pairs)}'
+    for n in c.policy_list if p.recipe_of(n)[0] == 'ours'))")
+  for pair in $sources; do
+    finished "${pair%%:*}" || rm -rf "/tmp/runs/paper/assess/${pair#*:}"
+  done
+  for p in $all; do
     if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
   done
   # Re-runs against other pools (ours_pool_*) follow ours, so ours is always listed

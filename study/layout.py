@@ -7,6 +7,7 @@ writes, so a killed stage is redone and a finished one is never redone::
 
     <paper>/baseline/              SAC run (train/run_dir.py) + eval.json      DONE.json
     <paper>/<policy>/              an RLHF run (below)
+    <paper>/<family>_p<n>/         the same at a label budget of n pairs (`budget_run`)
     <paper>/assess/<policy>/       assessment.json (eval.assess)               DONE.json
     <paper>/media/, report.md, report.html, results.json, timing.json
 
@@ -23,6 +24,7 @@ nothing of this layout.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +50,18 @@ SAC = "sac"
 EVAL = "eval"
 ASSESSMENT_FILE = "assessment.json"
 EVAL_FILE = "eval.json"  # a baseline run's final evaluation
+
+
+# Table III's runs at other label budgets: ``<family>_p<n>`` is the family's recipe at n
+# pairs (``ours_p150``: ours at 150 pairs, 300 preferences); the name carries the budget.
+BUDGET_FAMILIES = ("rlhf", "ours", "online_uniform", "online_disagreement")
+_BUDGET_RUN = re.compile(rf"^({'|'.join(BUDGET_FAMILIES)})_p([1-9][0-9]*)$")
+
+
+def budget_run(name: str) -> tuple[str, int] | None:
+    """(family, pairs) of a budget run's name, else None."""
+    m = _BUDGET_RUN.match(name)
+    return (m[1], int(m[2])) if m else None
 
 
 def round_dir(run: Path, r: int, rounds: int) -> Path:

@@ -14,11 +14,14 @@
    (``oracle_ft``); every SAC run watches that score as ``gold`` for overoptimisation;
    ``--pools=reweighted,bpref`` re-runs ``--pool_variant`` (labels, reward model, SAC)
    against other simulated pools, rated by them;
-5. evaluation of every policy (and of the scripted controller, as a humanlike
+5. Table III's label budgets: ``<family>_p<n>`` in ``--policies`` trains that family
+   (``rlhf``, ``ours``, ``online_uniform``, ``online_disagreement``) at n pairs, so
+   every variant can be compared at equal budgets (the GPU preset: 50, 150, 500);
+6. evaluation of every policy (and of the scripted controller, as a humanlike
    reference): success over the paper's 20 trials and over 1000, two-proportion
    z-tests against the baseline, simulated humanness with Student and Welch t-tests,
    behaviour measures;
-6. ``report.md`` and ``report.html`` in the run directory, with each table beside the
+7. ``report.md`` and ``report.html`` in the run directory, with each table beside the
    paper's numbers, the figures, the configs and the versions.
 
 This module runs the stages (and keeps each policy's assessment); the tables are
@@ -62,6 +65,9 @@ RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
            "rlhf_small": ("small_pairs", "paper", False),
            "ours": ("large_pairs", "finetune", True),
            "oracle": (None, "oracle", False), "oracle_ft": (None, "oracle", True)}
+# The policy of TRAIN_ORDER whose recipe each budget family (`layout.budget_run`) follows.
+FAMILY_BASE = {"rlhf": "rlhf_large", "ours": "ours", "online_uniform": "online_uniform",
+               "online_disagreement": "online_disagreement"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +77,8 @@ class PaperConfig:
     # What this call trains and assesses, trained in the order of TRAIN_ORDER whatever
     # the order here. A study can be split over several calls (machines with a time
     # limit per command) that share one run root: a later call keeps what exists.
+    # ``<family>_p<n>`` names a run at another label budget (see `recipe_of`); those
+    # train after the rest.
     policies: str = ("baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small,online_uniform,"
                      "online_disagreement")
     small_pairs: int = 50  # the paper's 100 preferences
@@ -122,14 +130,23 @@ class PaperConfig:
             raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
-        unknown = set(self.policy_list) - set(TRAIN_ORDER)
+        unknown = {p for p in self.policy_list
+                   if p not in TRAIN_ORDER and not layout.budget_run(p)}
         if unknown or not self.policy_list:
-            raise cli.ConfigError(f"--policies must be a comma list of {TRAIN_ORDER}, got "
-                                  f"{self.policies!r}")
+            raise cli.ConfigError(f"--policies must be a comma list of {TRAIN_ORDER} and "
+                                  f"<family>_p<pairs> with a family of "
+                                  f"{layout.BUDGET_FAMILIES}, got {self.policies!r}")
+        for p in self.policy_list:
+            base, pairs = recipe_of(p)
+            same = {self.large_pairs: base, **({self.small_pairs: "rlhf_small"}
+                                               if base == "rlhf_large" else {})}.get(pairs)
+            if pairs is not None and same:
+                raise cli.ConfigError(f"--policies: {p} is {same} (its label budget); "
+                                      "name that instead")
         if self.pool_variant not in RECIPES:
             raise cli.ConfigError(f"--pool_variant must be one of {tuple(RECIPES)}, got "
                                   f"{self.pool_variant!r}")
-        online = [p for p in self.policy_list if p in ONLINE]
+        online = [p for p in self.policy_list if recipe_of(p)[0] in ONLINE]
         if online:
             self.online_config(online[0], Path("."))  # its errors, before training
         from train.raters import NAMED_POOLS, pool_file
@@ -148,10 +165,19 @@ class PaperConfig:
         return tuple(p.strip() for p in self.pools.split(",") if p.strip())
 
     def online_config(self, name: str, root: Path) -> OnlineConfig:
-        """The config of online run ``name`` (a key of `ONLINE`) under ``root``."""
+        """The config of online run ``name`` (a key of `ONLINE` or a budget run of one)
+        under ``root``."""
+        base, pairs = recipe_of(name)
         return dataclasses.replace(self.online, out=str(root / name),
-                                   selection=ONLINE[name], env=self.env,
-                                   label_budget=self.large_pairs)
+                                   selection=ONLINE[base], env=self.env,
+                                   label_budget=pairs or self.large_pairs)
+
+    def budget_runs(self) -> tuple[str, ...]:
+        """The budget runs of ``policies``, by family then budget."""
+        runs = [p for p in self.policy_list if layout.budget_run(p)]
+        fam = layout.BUDGET_FAMILIES
+        return tuple(sorted(runs, key=lambda p: (fam.index(layout.budget_run(p)[0]),
+                                                 layout.budget_run(p)[1])))
 
     def pool_runs(self) -> dict[str, str]:
         """Run name -> pool of each re-run against another pool."""
@@ -193,10 +219,28 @@ def gpu_config() -> PaperConfig:
         oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
         online=online_presets["gpu"](),
+        # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
+        policies=PaperConfig.policies + "," + ",".join(
+            [f"{f}_p{n}" for n in (50, 150) for f in layout.BUDGET_FAMILIES
+             if (f, n) != ("rlhf", 50)]),
     )
 
 
 PRESETS = {"cpu": cpu_config, "gpu": gpu_config}
+
+
+def paper_run_at(cfg: PaperConfig, pairs: int) -> str:
+    """The paper's method at ``pairs`` pairs: the run whose labels ours at that budget
+    starts from."""
+    return {cfg.large_pairs: "rlhf_large", cfg.small_pairs: "rlhf_small"}.get(
+        pairs, f"rlhf_p{pairs}")
+
+
+def recipe_of(name: str) -> tuple[str, int | None]:
+    """The TRAIN_ORDER policy ``name`` is made like, and its label budget in pairs when
+    it is a budget run (``ours_p150``: ("ours", 150)); else (``name``, None)."""
+    budget = layout.budget_run(name)
+    return (FAMILY_BASE[budget[0]], budget[1]) if budget else (name, None)
 
 
 def _log(msg: str) -> None:
@@ -246,15 +290,16 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
 
 def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: Any = None,
              programs: dict[str, Any] | None = None, recipe: str | None = None,
-             pool: str = "") -> tuple[Path, Any]:
-    """Train policy ``name`` by `RECIPES` [``recipe``] (default: its own); ``pool``
-    labels (and defines gold) with another simulated pool."""
+             pool: str = "", pairs: int | None = None) -> tuple[Path, Any]:
+    """Train policy ``name`` by `RECIPES` [``recipe``] (default: its own) on ``pairs``
+    pairs (default: the recipe's); ``pool`` labels (and defines gold) with another
+    simulated pool."""
     from study import rlhf
 
     out = root / name
     pairs_field, variant, from_baseline = RECIPES[recipe or name]
     is_ours = variant == "finetune"
-    n_pairs = getattr(cfg, pairs_field) if pairs_field else 1
+    n_pairs = pairs or (getattr(cfg, pairs_field) if pairs_field else 1)
     label = rlhf.LabelSimConfig() if not pool else rlhf.LabelSimConfig(pool=pool)
     rcfg = rlhf.RLHFConfig(
         n_pairs=n_pairs, variant=variant,
@@ -270,12 +315,12 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         label=label, sac=sac_config(cfg, recipe or name),
         stages=("collect", "label", "reward", "sac"),
     )
-    large = root / "rlhf_large" / layout.DATASET
-    if is_ours and not pool and layout.is_done(large / layout.LABELS):
-        # Round 0 of ours sees the very preferences the paper's 1000-preference model
-        # saw; only what it does with them differs.
-        rcfg = dataclasses.replace(rcfg, dataset=str(large), labels=str(
-            layout.sim_labels(large, rcfg.seed)))
+    same = root / paper_run_at(cfg, n_pairs) / layout.DATASET
+    if is_ours and not pool and layout.is_done(same / layout.LABELS):
+        # Round 0 of ours sees the very preferences the paper's model at its budget saw;
+        # only what it does with them differs.
+        rcfg = dataclasses.replace(rcfg, dataset=str(same), labels=str(
+            layout.sim_labels(same, rcfg.seed)))
     _log(f"{name}: " + ("the raters' score as reward" if variant == "oracle" else
                         f"{n_pairs} pairs") + f", variant {variant}"
          + (", from the baseline" if from_baseline else "") + (f", pool {pool}" if pool
@@ -284,9 +329,11 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     return out, trainer
 
 
-def run_online(cfg: PaperConfig, root: Path, name: str) -> Path:
+def run_online(cfg: PaperConfig, root: Path, name: str,
+               programs: dict[Any, Any] | None = None) -> Path:
     """Train online policy ``name`` (`ONLINE`) into ``root/name``; its final policy is
-    ``root/name/sac``. An unfinished one (online runs do not resume) is set aside."""
+    ``root/name/sac``. An unfinished one (online runs do not resume) is set aside.
+    ``programs``: compiled programs shared with the call's other online runs."""
     from train.online.loop import run_online as online_loop
 
     out = root / name
@@ -300,7 +347,7 @@ def run_online(cfg: PaperConfig, root: Path, name: str) -> Path:
     ocfg = cfg.online_config(name, root)
     _log(f"{name}: online, {ocfg.label_budget} pairs chosen {ocfg.selection}, "
          f"{ocfg.num_epochs} rounds at most")
-    online_loop(ocfg, log=_log)
+    online_loop(ocfg, log=_log, programs=programs)
     layout.mark_done(out)
     return out
 
@@ -412,7 +459,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     _log(f"run directory {root} (re-running continues where it stopped)")
     t0 = time.perf_counter()
     pool_runs = cfg.pool_runs()
-    runs = {name: root / name for name in (*TRAIN_ORDER, *pool_runs)}
+    # Budget runs of an earlier call are reported too.
+    earlier = sorted(d.name for d in root.iterdir() if d.is_dir() and layout.budget_run(d.name))
+    budget = cfg.budget_runs() + tuple(n for n in earlier if n not in cfg.budget_runs())
+    runs = {name: root / name for name in (*TRAIN_ORDER, *pool_runs, *budget)}
     wanted = cfg.policy_list
     from eval.assess import AssessConfig, Assessor
 
@@ -422,7 +472,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     # Each policy is assessed as soon as it exists, so a run cut short still reports
     # what it finished (re-running, or --render_only, completes the report).
     if not cfg.render_only:
-        needs_base = any(RECIPES[p][2] for p in wanted if p in RECIPES)
+        needs_base = any(RECIPES[recipe_of(p)[0]][2] for p in wanted
+                         if recipe_of(p)[0] in RECIPES)
         if "baseline" not in wanted:
             runs["baseline"] = baseline = existing_baseline(cfg, root, needed=needs_base)
         shared = trainer = shared_trainer(cfg)
@@ -430,11 +481,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
             assess(assessor, {"baseline": baseline}, root)
         programs: dict[str, Any] = {}
-        # Re-runs against other pools follow their variant: a call that trains it.
-        todo = [(p, p, "") for p in TRAIN_ORDER[1:] if p in wanted and p in RECIPES] + [
-            (name, cfg.pool_variant, pool) for name, pool in pool_runs.items()
+        # Re-runs against other pools follow their variant: a call that trains it. The
+        # budget runs go last: a call cut short by a time limit loses them first.
+        todo = [(p, p, "", None) for p in TRAIN_ORDER[1:] if p in wanted] + [
+            (name, cfg.pool_variant, pool, None) for name, pool in pool_runs.items()
             if cfg.pool_variant in wanted]
-        for name, recipe, pool in todo:
+        todo = sorted(todo, key=lambda t: t[1] in ONLINE)  # the online runs after the rest
+        for p in cfg.budget_runs():
+            base, pairs = recipe_of(p)
+            todo.append((p, base, "", pairs))
+        for name, recipe, pool, pairs in todo:
+            if recipe in ONLINE:
+                run_online(cfg, root, name, programs)
+                assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
+                continue
             # Every run (the oracle's too: a learned reward blended to zero, gold paid)
             # has the same reward class and params: one program. A fine-tune without a
             # shared program (another SAC config) compiles its own; the paper's runs
@@ -443,12 +503,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             given = shared if from_baseline else trainer
             _, t = run_rlhf(cfg, root, name, baseline, fits(given, cfg,
                                                             sac_config(cfg, recipe)),
-                            programs, recipe, pool)
+                            programs, recipe, pool, pairs)
             if not from_baseline:
                 trainer = t
-            assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
-        for name in (p for p in TRAIN_ORDER if p in ONLINE and p in wanted):
-            run_online(cfg, root, name)
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {

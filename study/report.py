@@ -21,10 +21,12 @@ from common.stats import PAPER
 from mjx_stretch.env import EnvConfig
 from study import layout
 from study.tables import (
+    family_of,
     pct,
     policy_label,
     table_behaviour,
     table_iii,
+    table_iii_order,
     table_one,
     table_overoptimisation,
     table_two,
@@ -74,6 +76,51 @@ def write_policy_video(qpos: np.ndarray, goal: np.ndarray, env_cfg: EnvConfig,
 
 
 # ------------------------------------------------------------------------------ report
+def label_budget_figure(results: dict[str, Any], path: Path) -> bool:
+    """Success and humanness against the labels used, a line per family (Table III's
+    variants), the references as horizontal lines. Drawn (True) when some family has
+    runs at two budgets or more."""
+    lines: dict[str, list[tuple[int, float, float]]] = {}
+    for name, res in results.items():
+        family = family_of(name)
+        if family and "_pool_" not in name and res.get("labels_used"):
+            k, n = res["success"]["successes"], res["success"]["n_episodes"]
+            lines.setdefault(family, []).append(
+                (res["labels_used"], k / n, res["humanness"]["mean"]))
+    if not any(len(pts) > 1 for pts in lines.values()):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for family, pts in lines.items():
+        pts.sort()
+        x = [p[0] for p in pts]
+        for ax, col in zip(axes, (1, 2), strict=True):
+            ax.plot(x, [p[col] for p in pts], "o-", label=family)
+    for ref, style in (("baseline", "k--"), ("scripted", "g:"), ("oracle", "r-.")):
+        if ref in results:
+            r = results[ref]
+            s = r["success"]
+            axes[0].axhline(s["successes"] / s["n_episodes"], color=style[0],
+                            ls=style[1:], lw=1, label=ref)
+            axes[1].axhline(r["humanness"]["mean"], color=style[0], ls=style[1:], lw=1,
+                            label=ref)
+    axes[0].set(xscale="log", xlabel="labels used (pairs)", ylabel="success",
+                ylim=(-0.02, 1.02), title="task success")
+    axes[1].set(xscale="log", xlabel="labels used (pairs)", ylabel="humanness (1-5)",
+                ylim=(1, 5), title="simulated humanness")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    try:
+        io.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    finally:
+        plt.close(fig)
+    return True
+
+
 def _md_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -143,9 +190,10 @@ def write_report(root: Path, cfg: Any, results: dict[str, Any],
                 shutil.copyfile(src, dst)
                 figures.append((f"{policy_label(name)}: {label}", dst))
     t1h, t1r, t1s = table_one(results)
-    order = ["baseline", "scripted", "oracle", "oracle_ft", "rlhf_large", "ours",
-             "online_uniform", "online_disagreement"]
-    t3h, t3r, t3s = table_iii(results, order + sorted(n for n in results if "_pool_" in n))
+    t3h, t3r, t3s = table_iii(results, table_iii_order(results))
+    budget_fig = media / "label_budget.png"
+    if label_budget_figure(results, budget_fig):
+        figures.insert(0, ("Success and humanness against the label budget", budget_fig))
     watch = sac_evaluations(runs)
     toh, tor = table_overoptimisation(watch)
     warnings = [f"{label}: {r['warning/overoptimisation']}" for label, evals in watch.items()

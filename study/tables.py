@@ -24,6 +24,7 @@ from common.stats import (
     two_proportion_z_test,
     wilson_interval,
 )
+from study import layout
 
 POLICY_LABELS = {
     "baseline": "Without human feedback (SAC, hand-coded reward)",
@@ -38,10 +39,31 @@ POLICY_LABELS = {
 }
 
 
+# Each budget family (`study.layout.budget_run`): its label and its runs' plain names.
+FAMILIES = {
+    "rlhf": ("RLHF (paper's method)", ("rlhf_small", "rlhf_large")),
+    "ours": (POLICY_LABELS["ours"], ("ours",)),
+    "online_uniform": (POLICY_LABELS["online_uniform"], ("online_uniform",)),
+    "online_disagreement": (POLICY_LABELS["online_disagreement"], ("online_disagreement",)),
+}
+
+
+def family_of(name: str) -> str | None:
+    """The budget family a policy belongs to (``ours_p150`` and ``ours``: "ours")."""
+    budget = layout.budget_run(name)
+    if budget:
+        return budget[0]
+    return next((f for f, (_, plain) in FAMILIES.items() if name in plain), None)
+
+
 def policy_label(name: str) -> str:
-    """A policy's label; a re-run against another pool is its variant's, with the pool."""
+    """A policy's label; a re-run against another pool is its variant's, with the pool;
+    a budget run its family's, with its preferences (two a labelled pair)."""
     if name in POLICY_LABELS:
         return POLICY_LABELS[name]
+    budget = layout.budget_run(name)
+    if budget:
+        return f"{FAMILIES[budget[0]][0]}, {2 * budget[1]} preferences"
     variant, sep, pool = name.partition("_pool_")
     if sep and variant in POLICY_LABELS:
         return f"{POLICY_LABELS[variant]}; labelled by the {pool} pool"
@@ -195,6 +217,17 @@ def table_iii(results: dict[str, Any], names: Sequence[str] | None = None
             rows.append([policy_label(name), labels, f"{k / n:.1%} ({lo:.1%}-{hi:.1%}), {n}",
                          pool, f"{h['mean']:.2f} ({h['sd']:.2f})", p_cell, *tail])
     return header, rows, stats
+
+
+def table_iii_order(results: dict[str, Any]) -> list[str]:
+    """Table III's rows: the references, then each family by the labels it used (equal
+    budgets line up), then the re-runs against other pools."""
+    head = [n for n in ("baseline", "scripted", "oracle", "oracle_ft") if n in results]
+    body = []
+    for family in FAMILIES:
+        members = [n for n in results if family_of(n) == family]
+        body += sorted(members, key=lambda n: results[n].get("labels_used") or 0)
+    return head + body + sorted(n for n in results if "_pool_" in n)
 
 
 def table_overoptimisation(watch: dict[str, Sequence[dict[str, Any]]]

@@ -35,7 +35,8 @@ TOY = [
     "--online.final_episodes=8",
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
-            "online_uniform", "online_disagreement", "rlhf_small_pool_reweighted", "scripted"}
+            "online_uniform", "online_disagreement", "rlhf_small_pool_reweighted", "scripted",
+            "ours_p6"}
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ def study(tmp_path_factory):
     assert not (root / "paper" / "rlhf_small").exists()
     results = paper.main(["--preset=cpu", f"--run_root={root}",
                           "--policies=rlhf_small,oracle,oracle_ft,online_uniform,"
-                          "online_disagreement", *TOY])
+                          "online_disagreement,ours_p6", *TOY])
     return root / "paper", results
 
 
@@ -83,7 +84,8 @@ def test_report_has_the_tables_and_figures(study):
     timing = json.loads((root / "timing.json").read_text())
     assert [c["policies"] for c in timing["calls"]] == [
         ["baseline", "rlhf_large", "ours"],
-        ["rlhf_small", "oracle", "oracle_ft", "online_uniform", "online_disagreement"]]
+        ["rlhf_small", "oracle", "oracle_ft", "online_uniform", "online_disagreement",
+         "ours_p6"]]
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
@@ -208,7 +210,8 @@ def test_oracle_gold_watch_and_other_pool(study):
 
 def test_online_runs_are_assessed_at_the_large_budget(study):
     """Both online rules train to the large label budget, their final policy is a SAC run
-    the assessor loaded, and Table III has their rows with the labels they used."""
+    the assessor loaded, and Table III has their rows with the labels they used; the
+    second reuses the first one's compiled programs."""
     root, results = study
     md = (root / "report.md").read_text()
     t3 = {r["variant"]: r for r in _md_table(md, "Table III") if r["rated by"] == "default"}
@@ -219,6 +222,28 @@ def test_online_runs_are_assessed_at_the_large_budget(study):
         assert results[name]["policy"].endswith(f"{name}/sac")
         assert (root / name / "sac" / "config.json").exists()
         assert t3[tables.policy_label(name)]["labels used"] == "10"
+    # One call's online runs share their programs: the second compiles nothing.
+    compiled = [json.loads((root / name / "summary.json").read_text())["programs_compiled"]
+                for name in paper.ONLINE]
+    assert compiled == [4, 0]
+
+
+def test_a_budget_run_is_its_family_at_its_label_budget(study):
+    """ours_p6 is ours (fine-tuning the baseline) on 6 pairs; Table III lists it before
+    ours (fewer labels), and the label-budget figure is drawn (ours at two budgets)."""
+    root, results = study
+    cfg = json.loads((root / "ours_p6" / "rlhf_config.json").read_text())
+    assert cfg["variant"] == "finetune" and cfg["n_pairs"] == 6
+    # It starts from the labels of the paper's method at its budget (rlhf_small's).
+    assert cfg["dataset"].endswith("rlhf_small/dataset")
+    assert results["ours_p6"]["labels_used"] == 6
+    md = (root / "report.md").read_text()
+    rows = [r["variant"] for r in _md_table(md, "Table III") if r["rated by"] == "default"]
+    assert rows.index(tables.policy_label("ours_p6")) + 1 == rows.index(
+        tables.policy_label("ours"))
+    assert tables.policy_label("ours_p6").endswith(", 12 preferences")
+    assert (root / "media" / "label_budget.png").stat().st_size > 1000
+    assert "media/label_budget.png" in md
 
 
 def test_rerun_continues_without_retraining(study, tmp_path):
@@ -235,6 +260,13 @@ def test_rerun_continues_without_retraining(study, tmp_path):
 def test_paper_config_errors_name_the_problem(tmp_path):
     with pytest.raises(cli.ConfigError, match="--policies"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=baseline,magic"])
+    # A budget run at a budget another policy already has is that policy.
+    with pytest.raises(cli.ConfigError, match="rlhf_p10 is rlhf_small"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=rlhf_p10"])
+    with pytest.raises(cli.ConfigError, match="ours_p30 is ours"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p30"])
+    with pytest.raises(cli.ConfigError, match="--policies"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p0"])
     with pytest.raises(cli.ConfigError, match="--video_episodes"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--video_episodes=5"])
     # Ours fine-tunes a baseline: with none trained and none given it stops at once.

@@ -187,8 +187,46 @@ def _reward_arrays(eps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: v for k, v in eps.items() if np.asarray(v).dtype.kind == "f"}
 
 
-def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineResult:
-    """Run online preference learning as configured; writes everything under ``out``."""
+@dataclasses.dataclass(frozen=True)
+class _Programs:
+    """What a run compiles: the SAC trainer (on the env it was built for), the query
+    rollout and the ensemble's trajectory logits."""
+
+    trainer: Trainer
+    query_rollout: Callable[..., dict[str, jax.Array]]
+    logits_fn: Callable[..., jax.Array]
+
+
+def _program_key(cfg: OnlineConfig) -> OnlineConfig:
+    """The part of a config its programs depend on: not where it writes, how it picks
+    pairs, or how many it may ask for (those are data of the loop, not of a program)."""
+    return dataclasses.replace(cfg, out="", selection="uniform", label_budget=1)
+
+
+def _make_programs(cfg: OnlineConfig) -> _Programs:
+    reward = make_reward(cfg)
+    env = CupPlacementEnv(cfg.env, reward, reward.init_params(), record_reward_inputs=True)
+    trainer = make_trainer(env, cfg.sac_config(), replay_extras=(REWARD_INPUTS,),
+                           relabel_fn=lambda p, extras: env.reward_from_inputs(
+                               p, extras[REWARD_INPUTS]),
+                           guide=guide_policy(env))
+    model_cfg = cfg.reward.model
+    return _Programs(
+        trainer=trainer,
+        query_rollout=collect.make_rollout(env, trainer.policy_fn, sac_deterministic=False),
+        logits_fn=jax.jit(lambda mlp, norm, arrs: member_trajectory_logits(
+            model_cfg, mlp, norm, trajectory_features(model_cfg, arrs["obs"],
+                                                      arrs["actions"], arrs))))
+
+
+def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
+               programs: dict[Any, Any] | None = None) -> OnlineResult:
+    """Run online preference learning as configured; writes everything under ``out``.
+
+    ``programs`` keeps what this run compiles for the next run whose config differs
+    only in its output, selection rule or label budget (a study's online runs), which
+    then compiles nothing.
+    """
     t_start = time.perf_counter()
     out = Path(cfg.out) if cfg.out else Path("runs") / f"online-{cfg.selection}-{io.stamp()}"
     if (out / "config.json").exists():
@@ -197,17 +235,15 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
     sac_cfg = cfg.sac_config()
     reward = make_reward(cfg)
     params = reward.init_params()
-    env = CupPlacementEnv(cfg.env, reward, params, record_reward_inputs=True)
-    trainer = make_trainer(env, sac_cfg, replay_extras=(REWARD_INPUTS,),
-                           relabel_fn=lambda p, extras: env.reward_from_inputs(
-                               p, extras[REWARD_INPUTS]),
-                           guide=guide_policy(env))
+    cache = programs if programs is not None else {}
+    key_cfg = ("online", _program_key(cfg))
+    if key_cfg not in cache:
+        cache[key_cfg] = _make_programs(cfg)
+    progs: _Programs = cache[key_cfg]
+    trainer, query_rollout, logits_fn = progs.trainer, progs.query_rollout, progs.logits_fn
+    env = trainer.env
+    compiled_before = len(trainer._compiled)
     compile_s = trainer.precompile(params)
-    query_rollout = collect.make_rollout(env, trainer.policy_fn, sac_deterministic=False)
-    model_cfg = cfg.reward.model
-    logits_fn = jax.jit(lambda mlp, norm, arrs: member_trajectory_logits(
-        model_cfg, mlp, norm, trajectory_features(model_cfg, arrs["obs"], arrs["actions"],
-                                                  arrs)))
     key = jax.random.PRNGKey(sac_cfg.seed)
     init_fn, _ = trainer.compiled("init", key, params)
     state = init_fn(key, params)
@@ -345,7 +381,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print) -> OnlineR
         "final_success_stochastic": float(episode_success(fin["success"], fin["done"]).mean()),
         "final_eval": final_eval.to_dict(),
         "final_reward_agreement": _agreement(learned, truth),
-        "programs_compiled": len(trainer._compiled),
+        # Compiled by this run (0 when an earlier run's programs were reused).
+        "programs_compiled": len(trainer._compiled) - compiled_before,
         "time/compile_s": compile_s, "time/total_s": time.perf_counter() - t_start,
     }
     if last_fit is not None:
