@@ -34,14 +34,12 @@ install: $(VENV)/.installed
 # commands' compilation cache (tests/conftest.py; README, "The compilation cache")
 # compiles each once, and a later run, in this checkout or another, skips them.
 # Compilation is mostly single-threaded, so TEST_WORKERS processes (pytest-xdist, one
-# test file each at a time, module fixtures shared within a file) keep the cores busy;
-# --no-loadscope-reorder keeps tests/conftest.py's order (the longest files first), which
-# xdist would otherwise replace by the number of tests in each file.
+# test file each at a time, module fixtures shared within a file) keep the cores busy.
 TEST_WORKERS ?= 2
 test: $(VENV)/.installed
 	bash tests/browser_deps.sh
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder tests
+	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile tests
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

@@ -12,13 +12,3 @@ set_defaults()
 if (_cache := compile_cache_dir()) is not None:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     enable_compile_cache()
-
-# Files whose module fixtures run a whole study or online loop go first: with the
-# suite split over workers by file (make test), the longest start at once instead of
-# last, so they do not set the wall-clock alone.
-FIRST = ("test_pipeline.py", "test_online.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))
