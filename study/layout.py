@@ -54,7 +54,11 @@ EVAL_FILE = "eval.json"  # a baseline run's final evaluation
 
 # Table III's runs at other label budgets: ``<family>_p<n>`` is the family's recipe at n
 # pairs (``ours_p150``: ours at 150 pairs, 300 preferences); the name carries the budget.
-BUDGET_FAMILIES = ("rlhf", "ours", "online_uniform", "online_disagreement")
+# Each family's runs under their plain names, the last at the large budget (the one a
+# budget run of the family is made like).
+BUDGET_FAMILIES: dict[str, tuple[str, ...]] = {
+    "rlhf": ("rlhf_small", "rlhf_large"), "ours": ("ours",),
+    "online_uniform": ("online_uniform",), "online_disagreement": ("online_disagreement",)}
 _BUDGET_RUN = re.compile(rf"^({'|'.join(BUDGET_FAMILIES)})_p([1-9][0-9]*)$")
 
 
@@ -62,6 +66,14 @@ def budget_run(name: str) -> tuple[str, int] | None:
     """(family, pairs) of a budget run's name, else None."""
     m = _BUDGET_RUN.match(name)
     return (m[1], int(m[2])) if m else None
+
+
+def family_of(name: str) -> str | None:
+    """The budget family a policy belongs to (``ours_p150`` and ``ours``: "ours")."""
+    budget = budget_run(name)
+    if budget:
+        return budget[0]
+    return next((f for f, plain in BUDGET_FAMILIES.items() if name in plain), None)
 
 
 def round_dir(run: Path, r: int, rounds: int) -> Path:

@@ -65,9 +65,6 @@ RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
            "rlhf_small": ("small_pairs", "paper", False),
            "ours": ("large_pairs", "finetune", True),
            "oracle": (None, "oracle", False), "oracle_ft": (None, "oracle", True)}
-# The policy of TRAIN_ORDER whose recipe each budget family (`layout.budget_run`) follows.
-FAMILY_BASE = {"rlhf": "rlhf_large", "ours": "ours", "online_uniform": "online_uniform",
-               "online_disagreement": "online_disagreement"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,9 +135,11 @@ class PaperConfig:
                                   f"{layout.BUDGET_FAMILIES}, got {self.policies!r}")
         for p in self.policy_list:
             base, pairs = recipe_of(p)
-            same = {self.large_pairs: base, **({self.small_pairs: "rlhf_small"}
-                                               if base == "rlhf_large" else {})}.get(pairs)
-            if pairs is not None and same:
+            if pairs is None:
+                continue
+            same = (paper_run_at(self, pairs) if base == "rlhf_large" else
+                    base if pairs == self.large_pairs else p)
+            if same != p:
                 raise cli.ConfigError(f"--policies: {p} is {same} (its label budget); "
                                       "name that instead")
         if self.pool_variant not in RECIPES:
@@ -174,10 +173,9 @@ class PaperConfig:
 
     def budget_runs(self) -> tuple[str, ...]:
         """The budget runs of ``policies``, by family then budget."""
-        runs = [p for p in self.policy_list if layout.budget_run(p)]
-        fam = layout.BUDGET_FAMILIES
-        return tuple(sorted(runs, key=lambda p: (fam.index(layout.budget_run(p)[0]),
-                                                 layout.budget_run(p)[1])))
+        order = list(layout.BUDGET_FAMILIES)
+        runs = {p: b for p in self.policy_list if (b := layout.budget_run(p))}
+        return tuple(sorted(runs, key=lambda p: (order.index(runs[p][0]), runs[p][1])))
 
     def pool_runs(self) -> dict[str, str]:
         """Run name -> pool of each re-run against another pool."""
@@ -240,7 +238,7 @@ def recipe_of(name: str) -> tuple[str, int | None]:
     """The TRAIN_ORDER policy ``name`` is made like, and its label budget in pairs when
     it is a budget run (``ours_p150``: ("ours", 150)); else (``name``, None)."""
     budget = layout.budget_run(name)
-    return (FAMILY_BASE[budget[0]], budget[1]) if budget else (name, None)
+    return (layout.BUDGET_FAMILIES[budget[0]][-1], budget[1]) if budget else (name, None)
 
 
 def _log(msg: str) -> None:
@@ -493,19 +491,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         for name, recipe, pool, pairs in todo:
             if recipe in ONLINE:
                 run_online(cfg, root, name, programs)
-                assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
-                continue
-            # Every run (the oracle's too: a learned reward blended to zero, gold paid)
-            # has the same reward class and params: one program. A fine-tune without a
-            # shared program (another SAC config) compiles its own; the paper's runs
-            # keep the one they were given.
-            from_baseline = RECIPES[recipe][2]
-            given = shared if from_baseline else trainer
-            _, t = run_rlhf(cfg, root, name, baseline, fits(given, cfg,
-                                                            sac_config(cfg, recipe)),
-                            programs, recipe, pool, pairs)
-            if not from_baseline:
-                trainer = t
+            else:
+                # Every run (the oracle's too: a learned reward blended to zero, gold
+                # paid) has the same reward class and params: one program. A fine-tune
+                # without a shared program (another SAC config) compiles its own; the
+                # paper's runs keep the one they were given.
+                from_baseline = RECIPES[recipe][2]
+                given = shared if from_baseline else trainer
+                _, t = run_rlhf(cfg, root, name, baseline,
+                                fits(given, cfg, sac_config(cfg, recipe)), programs, recipe,
+                                pool, pairs)
+                if not from_baseline:
+                    trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {

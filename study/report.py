@@ -21,7 +21,6 @@ from common.stats import PAPER
 from mjx_stretch.env import EnvConfig
 from study import layout
 from study.tables import (
-    family_of,
     pct,
     policy_label,
     table_behaviour,
@@ -82,7 +81,7 @@ def label_budget_figure(results: dict[str, Any], path: Path) -> bool:
     runs at two budgets or more."""
     lines: dict[str, list[tuple[int, float, float]]] = {}
     for name, res in results.items():
-        family = family_of(name)
+        family = layout.family_of(name)
         if family and "_pool_" not in name and res.get("labels_used"):
             k, n = res["success"]["successes"], res["success"]["n_episodes"]
             lines.setdefault(family, []).append(

@@ -39,21 +39,10 @@ POLICY_LABELS = {
 }
 
 
-# Each budget family (`study.layout.budget_run`): its label and its runs' plain names.
-FAMILIES = {
-    "rlhf": ("RLHF (paper's method)", ("rlhf_small", "rlhf_large")),
-    "ours": (POLICY_LABELS["ours"], ("ours",)),
-    "online_uniform": (POLICY_LABELS["online_uniform"], ("online_uniform",)),
-    "online_disagreement": (POLICY_LABELS["online_disagreement"], ("online_disagreement",)),
-}
-
-
-def family_of(name: str) -> str | None:
-    """The budget family a policy belongs to (``ours_p150`` and ``ours``: "ours")."""
-    budget = layout.budget_run(name)
-    if budget:
-        return budget[0]
-    return next((f for f, (_, plain) in FAMILIES.items() if name in plain), None)
+# Each budget family's label (`study.layout.BUDGET_FAMILIES`).
+FAMILY_LABELS = {"rlhf": "RLHF (paper's method)", "ours": POLICY_LABELS["ours"],
+                 "online_uniform": POLICY_LABELS["online_uniform"],
+                 "online_disagreement": POLICY_LABELS["online_disagreement"]}
 
 
 def policy_label(name: str) -> str:
@@ -63,7 +52,7 @@ def policy_label(name: str) -> str:
         return POLICY_LABELS[name]
     budget = layout.budget_run(name)
     if budget:
-        return f"{FAMILIES[budget[0]][0]}, {2 * budget[1]} preferences"
+        return f"{FAMILY_LABELS[budget[0]]}, {2 * budget[1]} preferences"
     variant, sep, pool = name.partition("_pool_")
     if sep and variant in POLICY_LABELS:
         return f"{POLICY_LABELS[variant]}; labelled by the {pool} pool"
@@ -224,8 +213,8 @@ def table_iii_order(results: dict[str, Any]) -> list[str]:
     budgets line up), then the re-runs against other pools."""
     head = [n for n in ("baseline", "scripted", "oracle", "oracle_ft") if n in results]
     body = []
-    for family in FAMILIES:
-        members = [n for n in results if family_of(n) == family]
+    for family in layout.BUDGET_FAMILIES:
+        members = [n for n in results if layout.family_of(n) == family]
         body += sorted(members, key=lambda n: results[n].get("labels_used") or 0)
     return head + body + sorted(n for n in results if "_pool_" in n)
 
