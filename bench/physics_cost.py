@@ -19,7 +19,6 @@ from collections.abc import Callable
 
 import jax
 import mujoco
-from mujoco import mjx
 
 from bench.env_throughput import time_batch
 from common import io
@@ -55,8 +54,7 @@ VARIANTS: dict[str, tuple[str, Callable[[mujoco.MjModel], None]]] = {
 def make_env(variant: str) -> CupPlacementEnv:
     env = CupPlacementEnv(EnvConfig())
     VARIANTS[variant][1](env.mj_model)
-    env.mjx_model = mjx.put_model(env.mj_model, device=jax.local_devices()[0])
-    return env
+    return env.with_model(env.mj_model)
 
 
 def main(argv: list[str] | None = None) -> dict:

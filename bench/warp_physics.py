@@ -95,10 +95,8 @@ def make_env(impl: str, batch: int, bench: WarpBenchConfig, noslip: int = 0) -> 
     env = CupPlacementEnv(cfg)
     if noslip:
         # Bench-only: the env has no noslip option because its JAX backend ignores it.
-        from mujoco import mjx
-
         env.mj_model.opt.noslip_iterations = noslip
-        env.mjx_model = mjx.put_model(env.mj_model, device=jax.local_devices()[0], impl=impl)
+        env = env.with_model(env.mj_model)
     return env
 
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from importlib import resources
 from typing import Any
 
@@ -222,6 +223,49 @@ def load_mj_model(config: EnvConfig = EnvConfig()) -> mujoco.MjModel:
     return model
 
 
+@dataclasses.dataclass(frozen=True)
+class Physics:
+    """An MJX model and its jitted physics: ``forward(data)`` and
+    ``integrate(data, start, end)``, one control step of substeps with the servo
+    targets ramped from ``start`` to ``end``.
+
+    Jitted on their own so that JAX traces them once and every program that steps an
+    env reuses the trace (tracing MJX takes seconds, and a study builds dozens of
+    programs); XLA inlines the calls. They read no reward params, which may be another
+    program's tracers (`CupPlacementEnv.with_reward_params`).
+    """
+
+    model: mjx.Model
+    forward: Callable[[mjx.Data], mjx.Data]
+    integrate: Callable[[mjx.Data, jax.Array, jax.Array], mjx.Data]
+
+
+def make_physics(mj_model: mujoco.MjModel, config: EnvConfig) -> Physics:
+    """`Physics` of ``mj_model`` on this process's own device (under jax.distributed,
+    jax.devices()[0] may belong to another host, and a closed-over array there cannot
+    be compiled here)."""
+    model = mjx.put_model(mj_model, device=jax.local_devices()[0], impl=config.impl)
+    n = config.n_substeps
+
+    def integrate(data: mjx.Data, start: jax.Array, end: jax.Array) -> mjx.Data:
+        def substep(i: jax.Array, d: mjx.Data) -> mjx.Data:
+            # Servo targets move smoothly through the control step, as a motion profile
+            # would: a target that jumps every 0.1 s shakes whatever the gripper holds.
+            ctrl = start + (end - start) * ((i + 1) / n)
+            return mjx.step(model, d.replace(ctrl=ctrl))
+
+        return jax.lax.fori_loop(0, n, substep, data)
+
+    return Physics(model, jax.jit(lambda d: mjx.forward(model, d)), jax.jit(integrate))
+
+
+@functools.lru_cache(maxsize=16)
+def shared_physics(config: EnvConfig) -> Physics:
+    """The `Physics` of ``config``'s model, one per config in a process: every env
+    built with equal configs (a study builds many) shares its traces."""
+    return make_physics(load_mj_model(config), config)
+
+
 class CupPlacementEnv(Env):
     """Move the cup's base onto the blue goal marker (lift, slide, any way).
 
@@ -244,10 +288,8 @@ class CupPlacementEnv(Env):
         # (`reward_from_inputs`). Off by default: no other program carries the bytes.
         self.record_reward_inputs = record_reward_inputs
         self.mj_model = load_mj_model(config)
-        # This process's own device: under jax.distributed, jax.devices()[0] may belong
-        # to another host, and a closed-over array there cannot be compiled here.
-        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0],
-                                       impl=config.impl)
+        self._physics = shared_physics(config)
+        self.mjx_model = self._physics.model
         self.reward_fn: RewardFn = reward_fn if reward_fn is not None else HandCodedReward(
             config.reward)
         self._reward_params = (self.reward_fn.init_params() if reward_params is None
@@ -322,6 +364,15 @@ class CupPlacementEnv(Env):
         env._reward_params = params
         return env
 
+    def with_model(self, mj_model: mujoco.MjModel) -> CupPlacementEnv:
+        """The same env on a modified copy of its MjModel (benchmarks of model
+        variants), with physics of its own instead of the config's shared one."""
+        env = copy.copy(self)
+        env.mj_model = mj_model
+        env._physics = make_physics(mj_model, self.config)
+        env.mjx_model = env._physics.model
+        return env
+
     def reset(self, rng: jax.Array) -> State:
         cfg = self.config
         keys = jax.random.split(rng, 8)
@@ -353,7 +404,7 @@ class CupPlacementEnv(Env):
             userdata=jp.zeros_like(data.userdata),
             mocap_pos=jp.array([[goal_xy[0], goal_xy[1], 0.0]]),
         )
-        data = mjx.forward(self.mjx_model, data)
+        data = self._physics.forward(data)
         grip0 = data.site_xpos[self._grasp_site]
         data = data.replace(userdata=_set_ud(
             data.userdata, start_cup_pos=data.xpos[self._cup_body], start_gripper_pos=grip0,
@@ -381,17 +432,8 @@ class CupPlacementEnv(Env):
         invalid = ~jp.all(jp.isfinite(action))
         action = jp.clip(jp.where(invalid, 0.0, action), -1.0, 1.0)
         command = self._next_command(prev, action)
-        start, end = prev.ctrl, self._next_targets(prev, command)
-        n = cfg.n_substeps
-
-        def substep(i: jax.Array, d: mjx.Data) -> mjx.Data:
-            # Servo targets move smoothly through the control step, as a motion profile
-            # would: a target that jumps every 0.1 s shakes whatever the gripper holds.
-            ctrl = start + (end - start) * ((i + 1) / n)
-            return mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
-
-        data = jax.lax.fori_loop(0, n, substep,
-                                 prev.replace(userdata=_set_ud(prev.userdata, command=command)))
+        start = prev.replace(userdata=_set_ud(prev.userdata, command=command))
+        data = self._physics.integrate(start, prev.ctrl, self._next_targets(prev, command))
         grip_before = prev.site_xpos[self._grasp_site]
         hist = _ud(prev.userdata, "gripper_hist").reshape(2, 3)
         data = data.replace(userdata=_set_ud(

@@ -37,9 +37,19 @@ class BaselineConfig:
 
     sac: sac.SACConfig = dataclasses.field(default_factory=sac.cpu_preset)
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
-    eval_episodes: int = 1000  # final evaluation (the paper ran 20)
+    # Final evaluation (the paper ran 20); 0 skips it and eval.json, for a caller that
+    # assesses the policy itself (`study.paper`).
+    eval_episodes: int = 1000
     eval_seed: int = 2024  # fresh episodes, distinct from the training evals
     video_episodes: int = 0  # >0: also render that many episodes to <run>/eval.mp4
+
+    def __post_init__(self) -> None:
+        for name in ("eval_episodes", "video_episodes"):
+            if getattr(self, name) < 0:
+                raise cli.ConfigError(f"--{name} must be >= 0, got {getattr(self, name)}")
+        if self.video_episodes and not self.eval_episodes:
+            raise cli.ConfigError("--video_episodes needs the final evaluation "
+                                  "(--eval_episodes > 0)")
 
 
 def cpu_config() -> BaselineConfig:
@@ -134,6 +144,9 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
                                    "eval_seed": cfg.eval_seed}},
     )
     train_s = time.perf_counter() - t0
+    if cfg.eval_episodes == 0:
+        return {"run_dir": str(run), "env_steps": result.env_steps, "train_call_s": train_s,
+                "preset": extra["preset"]}
     rp = env.reward_params
     final = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed)
     rand = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed, random=True)

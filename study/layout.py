@@ -5,7 +5,7 @@ A study's run root (``runs/paper`` for ``make paper``; an RLHF run directory for
 directory holds ``DONE.json``, written atomically after everything else the stage
 writes, so a killed stage is redone and a finished one is never redone::
 
-    <paper>/baseline/              SAC run (train/run_dir.py) + eval.json      DONE.json
+    <paper>/baseline/              SAC run (train/run_dir.py)                  DONE.json
     <paper>/<policy>/              an RLHF run (below)
     <paper>/<family>_p<n>/         the same at a label budget of n pairs (`budget_run`)
     <paper>/assess/<policy>/       assessment.json (eval.assess)               DONE.json

@@ -185,18 +185,24 @@ class PaperConfig:
 
 
 def cpu_config() -> PaperConfig:
-    """A full report within minutes on two CPU cores (the numbers mean little)."""
-    tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=8_192, num_evals=2,
+    """The whole study at toy sizes within minutes on two CPU cores: every stage runs
+    and is reported, the numbers mean little. The physics is most of the cost there
+    (a few ms a control step), so every count of env steps is cut to the least that
+    still exercises its stage."""
+    tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=4_096, num_evals=2,
                                eval_episodes=8, min_replay_size=512)
     return PaperConfig(
         env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
-        eval_episodes=64, rated_episodes=12, trials=20,
-        baseline_sac=dataclasses.replace(tiny, num_timesteps=16_384, num_evals=4),
+        eval_episodes=32, rated_episodes=12, trials=20, video_episodes=1,
+        # Batches that divide both datasets (20 and 60 trajectories): none is padded.
+        collect_batch=20,
+        # Epochs as long as tiny's (2,048 steps): one compiled program for every run.
+        baseline_sac=dataclasses.replace(tiny, num_timesteps=8_192, num_evals=4),
         rlhf_sac=tiny, finetune_sac=tiny, oracle_sac=tiny, ours_rounds=1,
         # Two rounds of 16 pairs (the budget, large_pairs, cuts the second).
-        online=dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=4_096,
-                                   pairs_per_round=16, query_episodes=32,
-                                   final_episodes=32),
+        online=dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=2_048,
+                                   pairs_per_round=16, query_episodes=16,
+                                   final_episodes=16),
         # Re-runs against other pools are two more RLHF runs: the GPU preset's; the
         # pipeline test covers one at toy size.
         pools="",
@@ -275,8 +281,8 @@ def train_baseline(cfg: PaperConfig, root: Path, preset: str, trainer: Any) -> P
         return out
     if cfg.baseline_run:
         return Path(cfg.baseline_run)
-    bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env,
-                                   eval_episodes=cfg.eval_episodes)
+    # No evaluation of its own: the assessor evaluates it on every policy's episodes.
+    bcfg = baseline.BaselineConfig(sac=cfg.baseline_sac, env=cfg.env, eval_episodes=0)
     # The shared trainer's env is the hand-coded reward as a (1, 0) learned blend,
     # reporting the raters' score as "gold" as every RLHF run's does.
     env = trainer.env if trainer else rlhf.hand_coded_as_learned(rlhf.RLHFConfig(env=cfg.env))

@@ -322,3 +322,37 @@ def test_fresh_cups_stay_on_the_floor(env):
 
     z = np.asarray(first_step_heights(jax.random.split(jax.random.PRNGKey(0), 32)))
     assert np.all(np.abs(z - 0.05) < 2e-3), z
+
+
+def test_the_physics_is_traced_once_for_every_program(monkeypatch):
+    """Tracing MJX takes seconds: every program that steps an env (another batch
+    program, a scan, other reward params, reward params that are a program's
+    argument) reuses the one trace of its physics."""
+    traced = []
+    step = mjx.step
+
+    def counting(*args, **kwargs):
+        traced.append(1)
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(mjx, "step", counting)
+    # A config no other test builds: its physics is traced here first.
+    config = EnvConfig(episode_length=37)
+    env = CupPlacementEnv(config)
+    states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+    actions = jp.zeros((2, 6))
+    jax.jit(jax.vmap(env.step)).trace(states, actions)
+    other = env.with_reward_params(jax.tree.map(lambda x: 2 * x, env.reward_params))
+
+    def scan(s, a):
+        return jax.lax.scan(lambda c, _: (jax.vmap(other.step)(c, a), None), s, None,
+                            length=3)
+
+    jax.jit(scan).trace(states, actions)
+    jax.jit(lambda p, s, a: jax.vmap(env.with_reward_params(p).step)(s, a)).trace(
+        env.reward_params, states, actions)
+    # Another env of the same config shares the trace; a modified model has its own.
+    jax.jit(jax.vmap(CupPlacementEnv(config).step)).trace(states, actions)
+    assert len(traced) == 1
+    jax.jit(jax.vmap(env.with_model(env.mj_model).step)).trace(states, actions)
+    assert len(traced) == 2
