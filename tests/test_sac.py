@@ -605,3 +605,16 @@ def test_watch_term_is_logged_plotted_and_must_exist(tiny_run, tmp_path):
     with pytest.raises(KeyError, match="no reward term 'eval/reward/nope'"):
         sac.train(env, cfg, tmp_path / "bad", trainer=trainer, verbose=False,
                   watch_term="nope")
+
+
+def test_baseline_evaluation_counts_are_checked():
+    """0 final episodes skips the evaluation (the study assesses the baseline itself);
+    a negative count, or a video without the evaluation, is refused before training."""
+    from common.cli import ConfigError
+    from study import baseline
+
+    assert baseline.BaselineConfig(eval_episodes=0).eval_episodes == 0
+    with pytest.raises(ConfigError, match="--eval_episodes must be >= 0"):
+        baseline.BaselineConfig(eval_episodes=-1)
+    with pytest.raises(ConfigError, match="--video_episodes needs the final evaluation"):
+        baseline.BaselineConfig(eval_episodes=0, video_episodes=2)
