@@ -143,22 +143,19 @@ def run(cfg: BaselineConfig, run: Path, preset: str = "cpu", resume: bool = Fals
                       "baseline": {"eval_episodes": cfg.eval_episodes,
                                    "eval_seed": cfg.eval_seed}},
     )
-    train_s = time.perf_counter() - t0
-    if cfg.eval_episodes == 0:
-        return {"run_dir": str(run), "env_steps": result.env_steps, "train_call_s": train_s,
-                "preset": extra["preset"]}
-    rp = env.reward_params
-    final = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed)
-    rand = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed, random=True)
-    out: dict[str, Any] = {
-        **final.to_dict(),
-        "random_policy": rand.to_dict(),
+    run_info = {
         "run_dir": str(run),
         "env_steps": result.env_steps,
-        "train_call_s": train_s,
+        "train_call_s": time.perf_counter() - t0,
         "walltime_s": result.metrics.get("walltime"),
         "preset": extra["preset"],
     }
+    if cfg.eval_episodes == 0:
+        return run_info
+    rp = env.reward_params
+    final = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed)
+    rand = trainer.evaluation(result.params, rp, cfg.eval_episodes, cfg.eval_seed, random=True)
+    out: dict[str, Any] = {**final.to_dict(), "random_policy": rand.to_dict(), **run_info}
     if cfg.video_episodes > 0:
         from mjx_stretch import rollout as ro
 
