@@ -170,3 +170,88 @@ def test_guided_exploration_hands_over_from_the_guide_and_anneals_away():
     state = trainer.init(jax.random.PRNGKey(3), None)
     state, _ = trainer.epoch(state, None)
     assert int(np.sum(state.guide)) == 0
+
+
+def _fake_networks(q_best: jax.Array):
+    """Real policy network; a critic whose Q(s, a) = -|a - q_best|^2 (two heads)."""
+    nets = make_networks(4, 2, dataclasses.replace(sac.tiny_preset(), hidden_sizes=(8,)))
+
+    def q_apply(_norm, _params, obs, action):
+        q = -jnp.sum((action - q_best) ** 2, axis=-1, keepdims=True)
+        return jnp.concatenate([q, q], axis=-1)
+
+    return dataclasses.replace(nets, q_network=dataclasses.replace(nets.q_network,
+                                                                   apply=q_apply))
+
+
+def _batch(demo, guided) -> Transition:
+    n = len(guided)
+    return Transition(
+        observation=jnp.linspace(-1, 1, n * 4).reshape(n, 4), action=jnp.asarray(demo),
+        reward=jnp.zeros(n), discount=jnp.ones(n), next_observation=jnp.zeros((n, 4)),
+        extras={"state_extras": {"truncation": jnp.zeros(n),
+                                 "guided": jnp.asarray(guided, jnp.float32)},
+                "policy_extras": {}})
+
+
+def test_q_filtered_cloning_pulls_the_mean_action_to_the_guide_only_where_q_prefers_it():
+    from train.sac.losses import clone_term
+    from train.sac.networks import init_normalizer
+
+    norm = init_normalizer(4)
+    demo = jnp.full((6, 2), 0.8)
+    # The critic prefers the guide's action: the term is positive on guided rows only,
+    # and its gradient moves the policy's mean action towards the guide's.
+    nets = _fake_networks(jnp.array([0.8, 0.8]))
+    params = nets.policy_network.init(jax.random.PRNGKey(0))
+    mean = lambda p: nets.parametric_action_distribution.mode(  # noqa: E731
+        nets.policy_network.apply(norm, p, _batch(demo, [1] * 6).observation))
+    term = lambda p, g: clone_term(nets, p, norm, None, _batch(demo, g))  # noqa: E731
+    assert float(term(params, [0] * 6)) == 0.0  # no guided transition, nothing to clone
+    assert float(term(params, [1, 0, 0, 0, 0, 0])) > 0.0
+    grad = jax.grad(term)(params, [1] * 6)
+    stepped = jax.tree.map(lambda p, g: p - 0.5 * g, params, grad)
+    before = float(jnp.mean(jnp.abs(mean(params) - demo)))
+    assert float(jnp.mean(jnp.abs(mean(stepped) - demo))) < before
+    # The critic prefers the policy's own action (Q peaks at it): nothing is cloned.
+    own = mean(params)[0]
+    nets_own = _fake_networks(own)
+    assert float(clone_term(nets_own, params, norm, None,
+                            _batch(jnp.full((1, 2), 0.8), [1]))) == 0.0
+
+
+def test_cloning_the_guide_brings_the_policy_closer_to_it():
+    """Same run, same guide, clone weight 0 vs 5: the cloned policy's deterministic
+    actions end nearer the guide's; a clone weight without a guide is refused."""
+    env = PointMassEnv()
+
+    def steer(obs: jax.Array) -> jax.Array:  # towards the target: near optimal
+        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
+
+    base = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=32,
+                               num_timesteps=1024, num_evals=1, episode_length=16,
+                               guide_fraction=1.0, guide_until=10_000, guide_noise=0.0,
+                               min_replay_size=64, grad_updates_per_step=4)
+    with pytest.raises(ValueError, match="bc_weight=1.0 clones the guide's transitions"):
+        dataclasses.replace(base, guide_fraction=0.0, bc_weight=1.0).validate()
+    with pytest.raises(ValueError, match="bc_weight must be >= 0"):
+        dataclasses.replace(base, bc_weight=-1.0).validate()
+    gaps = []
+    for w in (0.0, 5.0):
+        trainer = sac.make_trainer(env, dataclasses.replace(base, bc_weight=w),
+                                   guide=lambda state: steer(state.obs))
+        state, _ = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
+        flags = jax.vmap(jax.vmap(trainer.replay.unravel))(state.replay.data)
+        assert ("guided" in flags.extras["state_extras"]) == (w > 0)  # stored only to clone
+        obs = flags.observation.reshape(-1, 4)
+        act = trainer.policy_fn(sac.policy_params(state), obs, jax.random.PRNGKey(0), True)
+        gaps.append(float(jnp.mean(jnp.abs(act - steer(obs)))))
+    assert gaps[1] < 0.75 * gaps[0], gaps
+
+
+def test_an_n_step_sample_is_guided_when_its_first_action_was():
+    steps = _steps([1.0, 2.0, 4.0], [1, 1, 1], [0, 0, 0])
+    steps.extras["state_extras"]["guided"] = jnp.array([1.0, 0.0, 0.0])
+    assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 1.0
+    steps.extras["state_extras"]["guided"] = jnp.array([0.0, 1.0, 1.0])
+    assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 0.0

@@ -56,6 +56,11 @@ class SACConfig:
     # episode to none, so the policy learns to finish, then to start, the task.
     guide_until: int = 1_000_000
     guide_noise: float = 0.1  # std of the Gaussian noise on the guide's actions
+    # Q-filtered behaviour cloning on the guide's stored transitions (train.sac.losses):
+    # the actor's loss adds this x mean|Q| x the squared distance between its mean action
+    # and the guide's where the critic prefers the guide's. Needs guide_fraction > 0;
+    # 0 turns it off (plain SAC).
+    bc_weight: float = 0.0
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64
@@ -116,6 +121,11 @@ class SACConfig:
             problems.append(f"guide_until must be positive (got {self.guide_until})")
         if not (math.isfinite(self.guide_noise) and self.guide_noise >= 0):
             problems.append(f"guide_noise must be >= 0 (got {self.guide_noise})")
+        if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0):
+            problems.append(f"bc_weight must be >= 0 (got {self.bc_weight})")
+        elif self.bc_weight > 0 and self.guide_fraction == 0:
+            problems.append(f"bc_weight={self.bc_weight} clones the guide's transitions: "
+                            "it needs guide_fraction > 0")
         if self.network_dtype not in ("float32", "bfloat16"):
             problems.append(f"network_dtype must be float32 or bfloat16 (got "
                             f"{self.network_dtype!r})")

@@ -13,6 +13,10 @@ import numpy as np
 from brax.training import types as brax_types
 from jax.flatten_util import ravel_pytree
 
+# The state_extras key that marks a stored action the exploration guide chose (stored
+# only by runs that clone the guide, SACConfig.bc_weight > 0).
+GUIDED = "guided"
+
 Transition = brax_types.Transition
 
 
@@ -145,6 +149,10 @@ def _n_step(steps: Transition, discounting: float) -> Transition:
     powers = discounting ** jnp.arange(n, dtype=jnp.float32)
     reward = jnp.sum(jnp.where(ended_before, 0.0, powers * steps.reward))
     at_last = jax.tree.map(lambda x: x[last], steps)
-    return at_last._replace(
+    extras = at_last.extras
+    if GUIDED in extras["state_extras"]:  # who chose the first step's action
+        extras = {**extras, "state_extras": {
+            **extras["state_extras"], GUIDED: steps.extras["state_extras"][GUIDED][0]}}
+    return at_last._replace(extras=extras,
         observation=steps.observation[0], action=steps.action[0], reward=reward,
         discount=at_last.discount * powers[last])

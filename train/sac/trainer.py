@@ -20,7 +20,6 @@ import optax
 from brax.envs.wrappers import training as brax_wrappers
 from brax.training import gradients
 from brax.training.acme import running_statistics
-from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
 from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding
@@ -28,6 +27,7 @@ from jax.sharding import PartitionSpec as P
 
 from mjx_stretch import rollout as ro
 from train import run_dir as rd
+from train.sac import losses as sac_losses
 from train.sac.config import _SCHEDULE_FIELDS, SACConfig
 from train.sac.networks import (
     PolicyFn,
@@ -37,7 +37,7 @@ from train.sac.networks import (
     make_policy_fn,
     with_random_switch,
 )
-from train.sac.replay import EnvMajorReplay, ReplayState, Transition
+from train.sac.replay import GUIDED, EnvMajorReplay, ReplayState, Transition
 
 
 # --------------------------------------------------------------------------------------
@@ -263,8 +263,11 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     alpha_opt = optax.adam(config.alpha_learning_rate)
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=config.reward_scaling, discounting=config.discounting,
-        action_size=act_size,
+        action_size=act_size, bc_weight=config.bc_weight,
     )
+    # The clone term needs to know which stored actions the guide chose; only runs that
+    # clone store the flag, so every other run's programs stay as they were.
+    mark_guided = config.bc_weight > 0
     alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_opt, pmap_axis_name=None)
     critic_update = gradients.gradient_update_fn(critic_loss, q_opt, pmap_axis_name=None)
     actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=None)
@@ -277,7 +280,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         next_observation=zeros_obs,
         extras={"state_extras": {"truncation": jnp.zeros((), jnp.float32), **{
             k: jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), reset_info[k])
-            for k in replay_extras}}, "policy_extras": {}},
+            for k in replay_extras},
+            **({GUIDED: jnp.zeros((), jnp.float32)} if mark_guided else {})},
+            "policy_extras": {}},
     )
     flat_dummy, unravel = ravel_pytree(dummy)
     replay = EnvMajorReplay(
@@ -373,7 +378,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             observation=env_state.obs, action=actions, reward=nstate.reward,
             discount=1 - nstate.done, next_observation=nstate.obs,
             extras={"policy_extras": {}, "state_extras": {
-                k: nstate.info[k] for k in ("truncation", *replay_extras)}})
+                **{k: nstate.info[k] for k in ("truncation", *replay_extras)},
+                **({GUIDED: under_guide.astype(jnp.float32)} if mark_guided
+                   else {})}})
         return nstate, tr, under_guide
 
     # ---- one training step: env step, insert, SGD -----------------------------------

@@ -1,0 +1,65 @@
+"""SAC's losses: brax's, and the actor's with Q-filtered behaviour cloning added.
+
+Behaviour cloning on the guide's transitions (Nair et al. 2018, "Overcoming Exploration
+in Reinforcement Learning with Demonstrations"): guided exploration puts a grasped cup
+in the replay, but the actor climbs the critic's gradient from its own actions and
+rarely finds the grasp's narrow region, so the grasp is lost as soon as the guide lets
+go. The clone term pulls the policy's mean action towards the guide's on the stored
+guided transitions, and only where the critic rates the guide's action above the
+policy's (the Q filter), so a policy that has become better than its guide is not
+pulled back. Its weight is relative to the critic's scale (as in TD3+BC, Fujimoto and
+Gu 2021), so one setting serves rewards of any size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.training.agents.sac import losses as sac_losses
+from brax.training.agents.sac import networks as sac_networks
+
+from train.sac.replay import GUIDED
+
+Loss = Callable[..., jax.Array]
+
+
+def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
+                discounting: float, action_size: int, bc_weight: float = 0.0
+                ) -> tuple[Loss, Loss, Loss]:
+    """brax's (alpha, critic, actor) losses; with ``bc_weight > 0`` the actor's adds
+    the Q-filtered clone term on transitions whose ``state_extras[GUIDED]`` is 1."""
+    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
+        networks, reward_scaling=reward_scaling, discounting=discounting,
+        action_size=action_size)
+    if bc_weight == 0:
+        return alpha_loss, critic_loss, actor_loss
+
+    def actor_loss_with_bc(policy_params: Any, normalizer_params: Any, q_params: Any,
+                           alpha: jax.Array, transitions: Any, key: jax.Array) -> jax.Array:
+        sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
+        return sac + bc_weight * clone_term(networks, policy_params, normalizer_params,
+                                            q_params, transitions)
+
+    return alpha_loss, critic_loss, actor_loss_with_bc
+
+
+def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
+               normalizer_params: Any, q_params: Any, transitions: Any) -> jax.Array:
+    """Mean over the batch's guided transitions of the squared distance between the
+    policy's mean action and the guide's, kept where min-Q rates the guide's action
+    higher, scaled by the critic's mean |Q| (no gradient through the scale or the
+    filter). 0 when the batch holds no guided transition."""
+    obs, demo = transitions.observation, transitions.action
+    guided = transitions.extras["state_extras"][GUIDED].astype(jnp.float32)
+    dist = networks.policy_network.apply(normalizer_params, policy_params, obs)
+    mean = networks.parametric_action_distribution.mode(dist)
+    q_demo = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs, demo), -1)
+    q_pi = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs,
+                                            jax.lax.stop_gradient(mean)), -1)
+    keep = jax.lax.stop_gradient(guided * (q_demo > q_pi).astype(jnp.float32))
+    scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
+    sq = jnp.sum((mean - demo) ** 2, axis=-1)
+    return scale * jnp.sum(keep * sq) / jnp.maximum(jnp.sum(guided), 1.0)
