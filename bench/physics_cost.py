@@ -52,9 +52,19 @@ VARIANTS: dict[str, tuple[str, Callable[[mujoco.MjModel], None]]] = {
 
 
 def make_env(variant: str) -> CupPlacementEnv:
+    """The env with ``variant``'s changes applied; ``a+b`` applies both."""
     env = CupPlacementEnv(EnvConfig())
-    VARIANTS[variant][1](env.mj_model)
+    for name in variant.split("+"):
+        VARIANTS[name][1](env.mj_model)
     return env.with_model(env.mj_model)
+
+
+def describe(variant: str) -> str:
+    return "; ".join(VARIANTS[n][0] for n in variant.split("+"))
+
+
+def unknown_variants(names: list[str]) -> list[str]:
+    return [n for n in names if any(p not in VARIANTS for p in n.split("+"))]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -64,10 +74,10 @@ def main(argv: list[str] | None = None) -> dict:
     names = values.pop("variants", ",".join(VARIANTS)).split(",")
     batch, steps = int(values.pop("batch", "64")), int(values.pop("steps", "20"))
     out_path = values.pop("out", "")
-    unknown = [n for n in names if n not in VARIANTS]
+    unknown = unknown_variants(names)
     if rest or values or unknown or batch <= 0 or steps <= 0:
         raise SystemExit(f"physics_cost: bad arguments {rest or values or unknown or ''} "
-                         f"(variants: {', '.join(VARIANTS)}; batch and steps > 0)")
+                         f"(variants: {', '.join(VARIANTS)}, or a+b for both; batch and steps > 0)")
     device = jax.devices()[0]
     result = {"device": device.device_kind, "backend": jax.default_backend(),
               "jax": jax.__version__, "batch": batch, "steps": steps, "rows": []}
@@ -76,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     print("|---|---|---|---|---|")
     base = None
     for name in names:
-        row = {"variant": name, "change": VARIANTS[name][0],
+        row = {"variant": name, "change": describe(name),
                **time_batch(make_env(name), batch, steps)}
         base = base or (row["control_steps_per_s"] if name == "current" else None)
         rel = f"{row['control_steps_per_s'] / base:.2f}x" if base else "-"

@@ -2,7 +2,10 @@
 tests (tests/test_fidelity.py), MJX against MuJoCo's C engine.
 
     python -m bench.physics_fidelity [--seeds=16] [--hold_s=20] [--only=held,sliding,...]
-        [--out=physics.json]
+        [--variant=current] [--out=physics.json]
+
+``--variant``: a solver or contact change of `bench.physics_cost.VARIANTS` (``a+b``
+for both), applied to MJX and C alike, to see what a cheaper physics gives up.
 
 Tables:
 - held: the cup lifted in the closed gripper for ``hold_s`` seconds under each named
@@ -27,9 +30,10 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from bench import physics_cost
 from common import io
 from mjx_stretch import fidelity as F
-from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.env import CupPlacementEnv
 
 
 def held(env: CupPlacementEnv, seeds: int, hold_s: float) -> list[dict]:
@@ -131,18 +135,21 @@ def main(argv: list[str] | None = None) -> dict:
     hold_s = float(values.pop("hold_s", "20"))
     only = values.pop("only", "held,sliding,tilted,push").split(",")
     out_path = values.pop("out", None)
+    variant = values.pop("variant", "current")
     if values:
         raise SystemExit(f"unknown options: {sorted(values)}")
     unknown = set(only) - {"held", "sliding", "tilted", "push"}
-    if unknown or seeds <= 0 or hold_s <= 0:
-        raise SystemExit(f"bad options: only={only} seeds={seeds} hold_s={hold_s}")
-    env = CupPlacementEnv(EnvConfig())
+    if unknown or seeds <= 0 or hold_s <= 0 or physics_cost.unknown_variants([variant]):
+        raise SystemExit(f"bad options: only={only} seeds={seeds} hold_s={hold_s} "
+                         f"variant={variant} (variants: {', '.join(physics_cost.VARIANTS)})")
+    env = physics_cost.make_env(variant)
     opt = env.mj_model.opt
+    print(f"variant {variant}: {physics_cost.describe(variant)}")
     print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; "
           f"physics {opt.timestep * 1e3:.0f} ms, {opt.iterations} iterations, "
           f"{opt.ls_iterations} line-search, cone {'elliptic' if opt.cone else 'pyramidal'}, "
           f"impratio {opt.impratio:g}; {seeds} seeds")
-    results: dict = {}
+    results: dict = {"variant": variant}
     t0 = time.perf_counter()
     if "held" in only:
         results["held"] = held(env, seeds, hold_s)

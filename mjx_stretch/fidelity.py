@@ -62,7 +62,7 @@ class Run:
 def _with_state(env: CupPlacementEnv, state: State, qpos: jax.Array, qvel: jax.Array,
                 ctrl: jax.Array, userdata: jax.Array) -> State:
     d = state.pipeline_state.replace(qpos=qpos, qvel=qvel, ctrl=ctrl, userdata=userdata)
-    d = mjx.forward(env.mjx_model, d)
+    d = env._physics.forward(d)  # the env's shared, traced-once physics
     return state.replace(pipeline_state=d, obs=env._observation(d))
 
 
