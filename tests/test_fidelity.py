@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mjx_stretch import fidelity as F
-from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.env import CupPlacementEnv, EnvConfig, load_mj_model
 
 B, T = 4, 30  # one rollout shape: 4 seeds x 3 s
 
@@ -134,3 +134,18 @@ def test_push_slides_the_cup_as_c_does(env, height):
     dev = [np.abs(F.cup_pos(env, run.qpos)[b, t0[b]:t0[b] + 11]
                   - F.cup_pos(env, qc)[b, t0[b]:t0[b] + 11]).max() for b in range(B)]
     assert np.median(dev) < 0.010, dev
+
+
+def test_a_physics_variant_applies_every_named_change_and_unknown_ones_are_refused():
+    """bench.physics_fidelity --variant=a+b measures the fidelity of a cheaper physics:
+    both changes must reach the env's model (MJX and the C replay read it), and a
+    misspelt one must stop the bench before any simulation."""
+    from bench import physics_cost, physics_fidelity
+
+    env = physics_cost.make_env("ls6+pads_only")
+    m = env.mj_model
+    assert m.opt.ls_iterations == 6 and m.opt.iterations == load_mj_model().opt.iterations
+    assert m.geom_contype[m.geom("palm").id] == 0
+    assert env.mjx_model.opt.ls_iterations == 6  # the MJX model was rebuilt from it
+    with pytest.raises(SystemExit, match="variant=ls7"):
+        physics_fidelity.main(["--variant=ls7", "--seeds=1"])
