@@ -191,6 +191,7 @@ def cpu_config() -> PaperConfig:
     still exercises its stage."""
     tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=4_096, num_evals=2,
                                eval_episodes=8, min_replay_size=512)
+    one_epoch = dataclasses.replace(tiny, num_timesteps=2_048, num_evals=1)
     return PaperConfig(
         env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
         eval_episodes=32, rated_episodes=12, trials=20, video_episodes=1,
@@ -198,7 +199,8 @@ def cpu_config() -> PaperConfig:
         collect_batch=20,
         # Epochs as long as tiny's (2,048 steps): one compiled program for every run.
         baseline_sac=dataclasses.replace(tiny, num_timesteps=8_192, num_evals=4),
-        rlhf_sac=tiny, finetune_sac=tiny, oracle_sac=tiny, ours_rounds=1,
+        # The RLHF runs one epoch each: the study's stages, not their learning curves.
+        rlhf_sac=one_epoch, finetune_sac=one_epoch, oracle_sac=one_epoch, ours_rounds=1,
         # Two rounds of 16 pairs (the budget, large_pairs, cuts the second).
         online=dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=2_048,
                                    pairs_per_round=16, query_episodes=16,
@@ -219,8 +221,13 @@ def gpu_config() -> PaperConfig:
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
-        # The upper bound trains as long as the baseline it is compared with.
-        oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
+        # The upper bound trains as long as the baseline it is compared with. Neither
+        # the score alone nor the guide alone taught it the grasp (BENCHMARKS.md, "The
+        # oracle"): half its episodes start under the scripted controller until 2.5M
+        # steps, and its actor clones the guide where its critic agrees.
+        oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7,
+                                       guide_fraction=0.5, guide_until=2_500_000,
+                                       bc_weight=1.0),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
         online=online_presets["gpu"](),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
@@ -507,7 +514,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 _, t = run_rlhf(cfg, root, name, baseline,
                                 fits(given, cfg, sac_config(cfg, recipe)), programs, recipe,
                                 pool, pairs)
-                if not from_baseline:
+                # A run with its own SAC config (the oracle's clone term) keeps its
+                # program to itself: the paper's runs after it keep the shared one.
+                if not from_baseline and (trainer is None or t is trainer or
+                                          fits(t, cfg, cfg.rlhf_sac)):
                     trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}
