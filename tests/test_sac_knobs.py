@@ -206,7 +206,7 @@ def test_q_filtered_cloning_pulls_the_mean_action_to_the_guide_only_where_q_pref
     params = nets.policy_network.init(jax.random.PRNGKey(0))
     mean = lambda p: nets.parametric_action_distribution.mode(  # noqa: E731
         nets.policy_network.apply(norm, p, _batch(demo, [1] * 6).observation))
-    term = lambda p, g: clone_term(nets, p, norm, None, _batch(demo, g))  # noqa: E731
+    term = lambda p, g: clone_term(nets, p, norm, None, _batch(demo, g))[0]  # noqa: E731
     assert float(term(params, [0] * 6)) == 0.0  # no guided transition, nothing to clone
     assert float(term(params, [1, 0, 0, 0, 0, 0])) > 0.0
     grad = jax.grad(term)(params, [1] * 6)
@@ -216,8 +216,12 @@ def test_q_filtered_cloning_pulls_the_mean_action_to_the_guide_only_where_q_pref
     # The critic prefers the policy's own action (Q peaks at it): nothing is cloned.
     own = mean(params)[0]
     nets_own = _fake_networks(own)
-    assert float(clone_term(nets_own, params, norm, None,
-                            _batch(jnp.full((1, 2), 0.8), [1]))) == 0.0
+    one = _batch(jnp.full((1, 2), 0.8), [1])
+    value, aux = clone_term(nets_own, params, norm, None, one)
+    assert float(value) == 0.0 and float(aux["clone/kept"]) == 0.0
+    # Without the filter every guided transition is cloned.
+    value, aux = clone_term(nets_own, params, norm, None, one, q_filter=False)
+    assert float(value) > 0.0 and float(aux["clone/kept"]) == 1.0
 
 
 def test_cloning_the_guide_brings_the_policy_closer_to_it():
@@ -240,7 +244,11 @@ def test_cloning_the_guide_brings_the_policy_closer_to_it():
     for w in (0.0, 5.0):
         trainer = sac.make_trainer(env, dataclasses.replace(base, bc_weight=w),
                                    guide=lambda state: steer(state.obs))
-        state, _ = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
+        state, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
+        # The epoch reports what the clone term did (the filter's kept share).
+        assert ("clone/kept" in m) == (w > 0)
+        if w:
+            assert 0.0 < float(m["clone/kept"]) <= 1.0 and float(m["clone/guided"]) > 0
         flags = jax.vmap(jax.vmap(trainer.replay.unravel))(state.replay.data)
         assert ("guided" in flags.extras["state_extras"]) == (w > 0)  # stored only to clone
         obs = flags.observation.reshape(-1, 4)

@@ -61,6 +61,10 @@ class SACConfig:
     # and the guide's where the critic prefers the guide's. Needs guide_fraction > 0;
     # 0 turns it off (plain SAC).
     bc_weight: float = 0.0
+    # Clone only where the critic rates the guide's action above the policy's (Nair et
+    # al.'s Q filter); False clones every guided transition, for a critic that has not
+    # yet learned what the guide's actions are worth.
+    bc_q_filter: bool = True
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64

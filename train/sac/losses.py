@@ -27,31 +27,38 @@ Loss = Callable[..., jax.Array]
 
 
 def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
-                discounting: float, action_size: int, bc_weight: float = 0.0
-                ) -> tuple[Loss, Loss, Loss]:
-    """brax's (alpha, critic, actor) losses; with ``bc_weight > 0`` the actor's adds
-    the Q-filtered clone term on transitions whose ``state_extras[GUIDED]`` is 1."""
+                discounting: float, action_size: int, bc_weight: float = 0.0,
+                bc_q_filter: bool = True) -> tuple[Loss, Loss, Loss]:
+    """brax's (alpha, critic, actor) losses; the actor's returns ``(loss, aux)``. With
+    ``bc_weight > 0`` it adds the clone term on transitions whose
+    ``state_extras[GUIDED]`` is 1, and ``aux`` reports it (`clone_term`)."""
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=reward_scaling, discounting=discounting,
         action_size=action_size)
-    if bc_weight == 0:
-        return alpha_loss, critic_loss, actor_loss
 
-    def actor_loss_with_bc(policy_params: Any, normalizer_params: Any, q_params: Any,
-                           alpha: jax.Array, transitions: Any, key: jax.Array) -> jax.Array:
+    def actor_loss_with_aux(policy_params: Any, normalizer_params: Any, q_params: Any,
+                            alpha: jax.Array, transitions: Any, key: jax.Array
+                            ) -> tuple[jax.Array, dict[str, jax.Array]]:
         sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
-        return sac + bc_weight * clone_term(networks, policy_params, normalizer_params,
-                                            q_params, transitions)
+        if bc_weight == 0:
+            return sac, {}
+        clone, aux = clone_term(networks, policy_params, normalizer_params, q_params,
+                                transitions, q_filter=bc_q_filter)
+        return sac + bc_weight * clone, aux
 
-    return alpha_loss, critic_loss, actor_loss_with_bc
+    return alpha_loss, critic_loss, actor_loss_with_aux
 
 
 def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
-               normalizer_params: Any, q_params: Any, transitions: Any) -> jax.Array:
+               normalizer_params: Any, q_params: Any, transitions: Any,
+               q_filter: bool = True) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Mean over the batch's guided transitions of the squared distance between the
     policy's mean action and the guide's, kept where min-Q rates the guide's action
-    higher, scaled by the critic's mean |Q| (no gradient through the scale or the
-    filter). 0 when the batch holds no guided transition."""
+    higher (all of them without ``q_filter``), scaled by the critic's mean |Q| (no
+    gradient through the scale or the filter). 0 when the batch holds no guided
+    transition. Also returns what it did: ``clone/loss`` (the unweighted term),
+    ``clone/guided`` (the batch's guided share) and ``clone/kept`` (the share of guided
+    transitions the filter kept: near 0 means the critic rejects the guide)."""
     obs, demo = transitions.observation, transitions.action
     guided = transitions.extras["state_extras"][GUIDED].astype(jnp.float32)
     dist = networks.policy_network.apply(normalizer_params, policy_params, obs)
@@ -59,7 +66,11 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     q_demo = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs, demo), -1)
     q_pi = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs,
                                             jax.lax.stop_gradient(mean)), -1)
-    keep = jax.lax.stop_gradient(guided * (q_demo > q_pi).astype(jnp.float32))
+    better = (q_demo > q_pi).astype(jnp.float32) if q_filter else jnp.ones_like(guided)
+    keep = jax.lax.stop_gradient(guided * better)
     scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
     sq = jnp.sum((mean - demo) ** 2, axis=-1)
-    return scale * jnp.sum(keep * sq) / jnp.maximum(jnp.sum(guided), 1.0)
+    n_guided = jnp.maximum(jnp.sum(guided), 1.0)
+    term = scale * jnp.sum(keep * sq) / n_guided
+    return term, {"clone/loss": term, "clone/guided": jnp.mean(guided),
+                  "clone/kept": jnp.sum(keep) / n_guided}

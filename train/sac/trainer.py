@@ -263,14 +263,15 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     alpha_opt = optax.adam(config.alpha_learning_rate)
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=config.reward_scaling, discounting=config.discounting,
-        action_size=act_size, bc_weight=config.bc_weight,
+        action_size=act_size, bc_weight=config.bc_weight, bc_q_filter=config.bc_q_filter,
     )
     # The clone term needs to know which stored actions the guide chose; only runs that
     # clone store the flag, so every other run's programs stay as they were.
     mark_guided = config.bc_weight > 0
     alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_opt, pmap_axis_name=None)
     critic_update = gradients.gradient_update_fn(critic_loss, q_opt, pmap_axis_name=None)
-    actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=None)
+    actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=None,
+                                                has_aux=True)
 
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
     reset_info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
@@ -343,7 +344,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         c_loss, q_params, q_state = critic_update(
             ts.q_params, ts.policy_params, ts.normalizer, ts.target_q_params, alpha, batch,
             k_critic, optimizer_state=ts.q_opt_state)
-        p_loss, policy_params, policy_state = actor_update(
+        (p_loss, p_aux), policy_params, policy_state = actor_update(
             ts.policy_params, ts.normalizer, ts.q_params, alpha, batch, k_actor,
             optimizer_state=ts.policy_opt_state)
         target = jax.tree.map(lambda t, q: t * (1 - config.tau) + q * config.tau,
@@ -353,7 +354,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             target_q_params=target, q_opt_state=q_state, log_alpha=log_alpha,
             alpha_opt_state=alpha_state, grad_steps=ts.grad_steps + 1)
         losses = {"critic_loss": c_loss, "actor_loss": p_loss, "alpha_loss": a_loss,
-                  "alpha": jnp.exp(log_alpha)}
+                  "alpha": jnp.exp(log_alpha), **p_aux}
         return (ts, key), losses
 
     # ---- one env step of every env: the policy's actions, or the guide's -------------
@@ -448,7 +449,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         bad = m.pop("bad")
         out: dict[str, Any] = {}
         n_warm = jnp.sum(warm)
-        for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha"):
+        sgd_keys = [k for k in m if k.endswith("_loss") or k == "alpha" or
+                    k.startswith("clone/")]
+        for k in sgd_keys:  # means over the steps that ran SGD
             v = m.pop(k)
             out[k] = jnp.where(n_warm > 0, jnp.sum(jnp.where(warm > 0, v, 0.0)) /
                                jnp.maximum(n_warm, 1), jnp.nan)
