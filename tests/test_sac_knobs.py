@@ -263,3 +263,25 @@ def test_an_n_step_sample_is_guided_when_its_first_action_was():
     assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 1.0
     steps.extras["state_extras"]["guided"] = jnp.array([0.0, 1.0, 1.0])
     assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 0.0
+
+
+def test_the_clone_warm_start_trains_the_actor_on_the_guide_alone():
+    """While clone_only is set the actor's loss is the unfiltered clone error alone
+    (no critic term), after it SAC's loss plus the filtered clone term; refused
+    without a clone weight."""
+    from train.sac.losses import clone_term, make_losses
+    from train.sac.networks import init_normalizer
+
+    nets, norm = _fake_networks(jnp.array([-0.5, 0.3])), init_normalizer(4)
+    params = nets.policy_network.init(jax.random.PRNGKey(0))
+    batch = _batch(jnp.full((6, 2), 0.8), [1, 1, 0, 1, 0, 1])
+    *_, actor = make_losses(nets, reward_scaling=1.0, discounting=0.9, action_size=2,
+                            bc_weight=1.0, clone_warm_start=True)
+    key = jax.random.PRNGKey(1)
+    warm, _ = actor(params, norm, None, 0.1, batch, key, True)
+    _, pure = clone_term(nets, params, norm, None, batch, q_filter=False)
+    assert float(warm) == pytest.approx(float(pure["clone/mse"]))
+    after, aux = actor(params, norm, None, 0.1, batch, key, False)
+    assert float(after) != pytest.approx(float(warm)) and "clone/kept" in aux
+    with pytest.raises(ValueError, match="bc_only_until=100 needs bc_weight"):
+        dataclasses.replace(sac.tiny_preset(), bc_only_until=100).validate()

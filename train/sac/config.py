@@ -65,6 +65,11 @@ class SACConfig:
     # al.'s Q filter); False clones every guided transition, for a critic that has not
     # yet learned what the guide's actions are worth.
     bc_q_filter: bool = True
+    # Env steps (all envs) during which the actor learns by cloning the guide alone
+    # (a behaviour-cloning warm start; needs bc_weight > 0): a critic that has only
+    # seen a policy that cannot carry rates the guide's first steps of a carry below
+    # keeping still, so the Q filter alone would drop them. 0: no warm start.
+    bc_only_until: int = 0
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64
@@ -102,6 +107,8 @@ class SACConfig:
             problems.append("num_timesteps must stay below 2**31 (int32 step counters)")
         if not 0.0 < self.tau <= 1.0:
             problems.append(f"tau must be in (0, 1] (got {self.tau})")
+        if self.bc_only_until < 0:
+            problems.append(f"bc_only_until must be >= 0 (got {self.bc_only_until})")
         if self.init_alpha <= 0:
             problems.append(f"init_alpha must be positive (got {self.init_alpha})")
         if self.episode_length is not None and self.episode_length <= 0:
@@ -127,6 +134,8 @@ class SACConfig:
             problems.append(f"guide_noise must be >= 0 (got {self.guide_noise})")
         if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0):
             problems.append(f"bc_weight must be >= 0 (got {self.bc_weight})")
+        elif self.bc_only_until and not self.bc_weight > 0:
+            problems.append(f"bc_only_until={self.bc_only_until} needs bc_weight > 0")
         elif self.bc_weight > 0 and self.guide_fraction == 0:
             problems.append(f"bc_weight={self.bc_weight} clones the guide's transitions: "
                             "it needs guide_fraction > 0")

@@ -28,23 +28,34 @@ Loss = Callable[..., jax.Array]
 
 def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
                 discounting: float, action_size: int, bc_weight: float = 0.0,
-                bc_q_filter: bool = True) -> tuple[Loss, Loss, Loss]:
-    """brax's (alpha, critic, actor) losses; the actor's returns ``(loss, aux)``. With
-    ``bc_weight > 0`` it adds the clone term on transitions whose
-    ``state_extras[GUIDED]`` is 1, and ``aux`` reports it (`clone_term`)."""
+                bc_q_filter: bool = True, clone_warm_start: bool = False
+                ) -> tuple[Loss, Loss, Loss]:
+    """brax's (alpha, critic, actor) losses; the actor's returns ``(loss, aux)`` and
+    takes a last argument ``clone_only`` (a bool). With ``bc_weight > 0`` it adds the
+    clone term on transitions whose ``state_extras[GUIDED]`` is 1, and ``aux`` reports
+    it (`clone_term`). With ``clone_warm_start``, while ``clone_only`` is true the actor
+    learns by cloning alone (every guided transition, no critic term): a warm start, so
+    that the critic has seen a policy that carries before the Q filter judges the guide.
+    """
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=reward_scaling, discounting=discounting,
         action_size=action_size)
 
     def actor_loss_with_aux(policy_params: Any, normalizer_params: Any, q_params: Any,
-                            alpha: jax.Array, transitions: Any, key: jax.Array
+                            alpha: jax.Array, transitions: Any, key: jax.Array,
+                            clone_only: jax.Array | bool = False
                             ) -> tuple[jax.Array, dict[str, jax.Array]]:
         sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
         if bc_weight == 0:
             return sac, {}
         clone, aux = clone_term(networks, policy_params, normalizer_params, q_params,
                                 transitions, q_filter=bc_q_filter)
-        return sac + bc_weight * clone, aux
+        loss = sac + bc_weight * clone
+        if clone_warm_start:
+            _, pure = clone_term(networks, policy_params, normalizer_params, q_params,
+                                 transitions, q_filter=False)
+            loss = jnp.where(clone_only, pure["clone/mse"], loss)
+        return loss, aux
 
     return alpha_loss, critic_loss, actor_loss_with_aux
 
@@ -57,6 +68,7 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     higher (all of them without ``q_filter``), scaled by the critic's mean |Q| (no
     gradient through the scale or the filter). 0 when the batch holds no guided
     transition. Also returns what it did: ``clone/loss`` (the unweighted term),
+    ``clone/mse`` (the same without the |Q| scale),
     ``clone/guided`` (the batch's guided share) and ``clone/kept`` (the share of guided
     transitions the filter kept: near 0 means the critic rejects the guide)."""
     obs, demo = transitions.observation, transitions.action
@@ -73,4 +85,5 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     n_guided = jnp.maximum(jnp.sum(guided), 1.0)
     term = scale * jnp.sum(keep * sq) / n_guided
     return term, {"clone/loss": term, "clone/guided": jnp.mean(guided),
-                  "clone/kept": jnp.sum(keep) / n_guided}
+                  "clone/kept": jnp.sum(keep) / n_guided,
+                  "clone/mse": jnp.sum(keep * sq) / n_guided}

@@ -264,6 +264,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=config.reward_scaling, discounting=config.discounting,
         action_size=act_size, bc_weight=config.bc_weight, bc_q_filter=config.bc_q_filter,
+        clone_warm_start=config.bc_only_until > 0,
     )
     # The clone term needs to know which stored actions the guide chose; only runs that
     # clone store the flag, so every other run's programs stay as they were.
@@ -346,7 +347,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             k_critic, optimizer_state=ts.q_opt_state)
         (p_loss, p_aux), policy_params, policy_state = actor_update(
             ts.policy_params, ts.normalizer, ts.q_params, alpha, batch, k_actor,
-            optimizer_state=ts.policy_opt_state)
+            ts.env_steps < config.bc_only_until, optimizer_state=ts.policy_opt_state)
         target = jax.tree.map(lambda t, q: t * (1 - config.tau) + q * config.tau,
                               ts.target_q_params, q_params)
         ts = ts.replace(
