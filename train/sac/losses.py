@@ -8,7 +8,9 @@ go. The clone term pulls the policy's mean action towards the guide's on the sto
 guided transitions, and only where the critic rates the guide's action above the
 policy's (the Q filter), so a policy that has become better than its guide is not
 pulled back. Its weight is relative to the critic's scale (as in TD3+BC, Fujimoto and
-Gu 2021), so one setting serves rewards of any size.
+Gu 2021), so one setting serves rewards of any size. A critic that has only seen a
+policy which cannot finish the task may rate the guide below it everywhere; the warm
+start (cloning alone for a while) lets it first see a policy that does.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from brax.training.agents.sac import networks as sac_networks
 
 from train.sac.replay import GUIDED
 
-Loss = Callable[..., jax.Array]
+Loss = Callable[..., Any]
 
 
 def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
