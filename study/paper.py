@@ -224,11 +224,13 @@ def gpu_config() -> PaperConfig:
         # The upper bound trains as long as the baseline it is compared with. Neither
         # the score alone, the guide alone nor the Q-filtered clone term taught it to
         # carry (BENCHMARKS.md, "The oracle"): half its episodes start under the
-        # scripted controller until 2.5M steps, its actor clones the guide alone for
-        # the first 1M, then where its critic agrees.
+        # scripted controller until 2.5M steps, its actor clones the guide (noise-free,
+        # as a clone of noisy actions is too imprecise to place the cup) alone for the
+        # first 1M steps, then where its critic agrees.
         oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7,
                                        guide_fraction=0.5, guide_until=2_500_000,
-                                       bc_weight=1.0, bc_only_until=1_000_000),
+                                       guide_noise=0.0, bc_weight=1.0,
+                                       bc_only_until=1_000_000),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
         online=online_presets["gpu"](),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
