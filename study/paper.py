@@ -519,8 +519,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                 pool, pairs)
                 # A run with its own SAC config (the oracle's clone term) keeps its
                 # program to itself: the paper's runs after it keep the shared one.
-                if not from_baseline and (trainer is None or t is trainer or
-                                          fits(t, cfg, cfg.rlhf_sac)):
+                if not from_baseline and (trainer is None or fits(t, cfg, cfg.rlhf_sac)):
                     trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
     finals = {name: final_policy(run) for name, run in runs.items()}

@@ -50,13 +50,11 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
         sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
         if bc_weight == 0:
             return sac, {}
-        clone, aux = clone_term(networks, policy_params, normalizer_params, q_params,
-                                transitions, q_filter=bc_q_filter)
+        clone, aux, unfiltered_mse = _clone(networks, policy_params, normalizer_params,
+                                            q_params, transitions, q_filter=bc_q_filter)
         loss = sac + bc_weight * clone
         if clone_warm_start:
-            _, pure = clone_term(networks, policy_params, normalizer_params, q_params,
-                                 transitions, q_filter=False)
-            loss = jnp.where(clone_only, pure["clone/mse"], loss)
+            loss = jnp.where(clone_only, unfiltered_mse, loss)
         return loss, aux
 
     return alpha_loss, critic_loss, actor_loss_with_aux
@@ -73,6 +71,16 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     ``clone/mse`` (the same without the |Q| scale),
     ``clone/guided`` (the batch's guided share) and ``clone/kept`` (the share of guided
     transitions the filter kept: near 0 means the critic rejects the guide)."""
+    term, aux, _ = _clone(networks, policy_params, normalizer_params, q_params,
+                          transitions, q_filter)
+    return term, aux
+
+
+def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_params: Any,
+           q_params: Any, transitions: Any, q_filter: bool
+           ) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
+    """`clone_term` and, from the same forward passes, the unscaled squared clone error
+    over every guided transition (what the warm start minimises)."""
     obs, demo = transitions.observation, transitions.action
     guided = transitions.extras["state_extras"][GUIDED].astype(jnp.float32)
     dist = networks.policy_network.apply(normalizer_params, policy_params, obs)
@@ -86,6 +94,6 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     sq = jnp.sum((mean - demo) ** 2, axis=-1)
     n_guided = jnp.maximum(jnp.sum(guided), 1.0)
     term = scale * jnp.sum(keep * sq) / n_guided
-    return term, {"clone/loss": term, "clone/guided": jnp.mean(guided),
-                  "clone/kept": jnp.sum(keep) / n_guided,
-                  "clone/mse": jnp.sum(keep * sq) / n_guided}
+    aux = {"clone/loss": term, "clone/guided": jnp.mean(guided),
+           "clone/kept": jnp.sum(keep) / n_guided, "clone/mse": jnp.sum(keep * sq) / n_guided}
+    return term, aux, jnp.sum(guided * sq) / n_guided

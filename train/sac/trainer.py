@@ -267,7 +267,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         clone_warm_start=config.bc_only_until > 0,
     )
     # The clone term needs to know which stored actions the guide chose; only runs that
-    # clone store the flag, so every other run's programs stay as they were.
+    # clone store the flag, so every other run's replay rows stay as they were.
     mark_guided = config.bc_weight > 0
     alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_opt, pmap_axis_name=None)
     critic_update = gradients.gradient_update_fn(critic_loss, q_opt, pmap_axis_name=None)
