@@ -145,3 +145,91 @@ def assess_policy(sac_run: str | Path | None, env_config: EnvConfig = EnvConfig(
                   config: AssessConfig = AssessConfig()) -> dict[str, Any]:
     """One-off `Assessor(...).assess(sac_run)` summary."""
     return Assessor(env_config, config).assess(sac_run)[0]
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AssessCLIConfig:
+    """Options of ``python -m eval.assess``: one policy assessed the way the study
+    assesses its policies, optionally against another on the same episodes."""
+
+    run_dir: str = ""  # a SAC run directory, or "scripted" for the scripted controller
+    # Another run directory (or "scripted") assessed on the same start states: adds
+    # paired tests (t and Wilcoxon on ratings, McNemar on success) of run_dir against it.
+    against: str = ""
+    n_episodes: int = 1000
+    n_rated: int = 200
+    seed: int = 12345
+    out: str = ""  # default: <run_dir>/assessment.json (scripted: assessment_scripted.json)
+
+    def __post_init__(self) -> None:
+        if self.n_episodes < 1 or not 1 <= self.n_rated <= self.n_episodes:
+            raise ValueError(f"--n_episodes must be >= 1 and --n_rated in [1, n_episodes], "
+                             f"got {self.n_episodes} and {self.n_rated}")
+
+
+def _policy_arg(spec: str) -> Path | None:
+    if spec == "scripted":
+        return None
+    path = Path(spec)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"{spec}: not a run directory (no config.json)")
+    return path
+
+
+def _summary_line(name: str, r: dict[str, Any]) -> str:
+    s, h, b = r["success"], r["humanness"], r["behaviour"]
+    return (f"[assess] {name}: success {s['success_rate']:.1%} over {s['n_episodes']}, "
+            f"humanness {h['mean']:.2f} (sd {h['sd']:.2f}, n={h['n']}), lifted "
+            f"{b['lifted_fraction']:.0%} of travel, knocked over {b['knocked_over']:.1%}")
+
+
+def main(argv: Any = None) -> dict[str, Any]:
+    """Assess ``--run_dir`` (and ``--against``) and write the summary JSON."""
+    import sys
+
+    from common import cli, io
+    from common.stats import mcnemar, paired_tests
+    from train import run_dir as rd
+
+    cfg, _ = cli.parse_config(list(sys.argv[1:] if argv is None else argv),
+                              {"default": AssessCLIConfig}, "default")
+    if not cfg.run_dir:
+        raise cli.ConfigError("--run_dir is required (a run directory or 'scripted')")
+    policy = _policy_arg(cfg.run_dir)
+    other = _policy_arg(cfg.against) if cfg.against else None
+    # Every policy is assessed on the env its run trained on; the first run's decides.
+    source = policy if policy is not None else other
+    env_config = (rd.make_env(rd.read_config(source)).config if source is not None
+                  else EnvConfig())
+    out = Path(cfg.out) if cfg.out else (policy / "assessment.json" if policy else
+                                         Path("assessment_scripted.json"))
+    assessor = Assessor(env_config, AssessConfig(
+        n_episodes=cfg.n_episodes, n_rated=cfg.n_rated, seed=cfg.seed,
+        n_trials=min(20, cfg.n_episodes)))
+    result, _ = assessor.assess(policy)
+    print(_summary_line(cfg.run_dir, result), flush=True)
+    if cfg.against:
+        base, _ = assessor.assess(other)
+        print(_summary_line(cfg.against, base), flush=True)
+        pt = paired_tests(result["humanness"]["ratings"], base["humanness"]["ratings"])
+        mc = mcnemar(result["success"]["per_episode"], base["success"]["per_episode"])
+        result["against"] = {"policy": cfg.against, "assessment": base,
+                             "humanness_paired": dataclasses.asdict(pt),
+                             "success_mcnemar": dataclasses.asdict(mc)}
+        print(f"[assess] against {cfg.against}: humanness difference "
+              f"{pt.mean_difference:+.2f}, paired t p={pt.paired_p:.3g}, Wilcoxon "
+              f"p={pt.wilcoxon_p:.3g}; success McNemar p={mc.p_value:.3g} "
+              f"({mc.only_a} only {cfg.run_dir}, {mc.only_b} only {cfg.against})",
+              flush=True)
+    io.write_json(out, result)
+    print(f"[assess] -> {out}", flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    from common.cli import run_main
+
+    run_main(main, "eval.assess", (FileNotFoundError, ValueError))

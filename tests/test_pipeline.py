@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from common import cli
@@ -255,6 +256,39 @@ def test_rerun_continues_without_retraining(study, tmp_path):
                           *TOY])
     assert (root / "rlhf_large" / "sac" / "DONE.json").stat().st_mtime == mtime
     assert set(results) == POLICIES
+
+
+def test_assess_cli_matches_the_study_and_pairs_policies(study, tmp_path):
+    """`python -m eval.assess` on the baseline's run gives the study's own assessment
+    (same episodes, same raters), and against the scripted controller adds paired tests
+    over the same rated episodes."""
+    from eval import assess
+
+    root, results = study
+    out = tmp_path / "a.json"
+    r = assess.main([f"--run_dir={results['baseline']['policy']}", "--against=scripted",
+                     "--n_episodes=16", "--n_rated=6", f"--out={out}"])
+    assert json.loads(out.read_text())["success"] == r["success"]
+    for key in ("success", "humanness"):
+        assert r[key] == results["baseline"][key], key
+        assert r["against"]["assessment"][key] == results["scripted"][key], key
+    paired = r["against"]["humanness_paired"]
+    assert paired["n"] == 6
+    diff = np.mean(results["baseline"]["humanness"]["ratings"]) - np.mean(
+        results["scripted"]["humanness"]["ratings"])
+    assert paired["mean_difference"] == pytest.approx(diff)
+    assert r["against"]["success_mcnemar"]["n"] == 16
+
+
+def test_assess_cli_refuses_bad_input(tmp_path):
+    from eval import assess
+
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        assess.main([f"--run_dir={tmp_path}"])
+    with pytest.raises(ValueError, match="n_rated"):
+        assess.main(["--run_dir=scripted", "--n_episodes=4", "--n_rated=5"])
+    with pytest.raises(cli.ConfigError, match="run_dir is required"):
+        assess.main([])
 
 
 def test_paper_config_errors_name_the_problem(tmp_path):

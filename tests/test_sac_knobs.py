@@ -266,22 +266,49 @@ def test_an_n_step_sample_is_guided_when_its_first_action_was():
 
 
 def test_the_clone_warm_start_trains_the_actor_on_the_guide_alone():
-    """While clone_only is set the actor's loss is the unfiltered clone error alone
-    (no critic term), after it SAC's loss plus the filtered clone term; refused
-    without a clone weight."""
-    from train.sac.losses import clone_term, make_losses
+    """While clone_only is set the actor's loss is the unfiltered clone error plus SAC's
+    entropy term, with no critic term; after it SAC's loss plus the filtered clone
+    term; refused without a clone weight."""
+    from train.sac.losses import CLONE_TARGET_LIMIT, make_losses
     from train.sac.networks import init_normalizer
 
-    nets, norm = _fake_networks(jnp.array([-0.5, 0.3])), init_normalizer(4)
-    params = nets.policy_network.init(jax.random.PRNGKey(0))
-    batch = _batch(jnp.full((6, 2), 0.8), [1, 1, 0, 1, 0, 1])
-    *_, actor = make_losses(nets, reward_scaling=1.0, discounting=0.9, action_size=2,
-                            bc_weight=1.0, clone_warm_start=True)
+    norm = init_normalizer(4)
+    batch = _batch(jnp.full((6, 2), 1.0), [1, 1, 0, 1, 0, 1])  # a guide at full speed
     key = jax.random.PRNGKey(1)
-    warm, _ = actor(params, norm, None, 0.1, batch, key, True)
-    _, pure = clone_term(nets, params, norm, None, batch, q_filter=False)
-    assert float(warm) == pytest.approx(float(pure["clone/mse"]))
+    warm = {}
+    for q_best in (-0.5, 0.3):  # two critics: the warm start must not see either
+        nets = _fake_networks(jnp.array([q_best, q_best]))
+        params = nets.policy_network.init(jax.random.PRNGKey(0))
+        *_, actor = make_losses(nets, reward_scaling=1.0, discounting=0.9, action_size=2,
+                                bc_weight=1.0, clone_warm_start=True)
+        warm[q_best] = [float(actor(params, norm, None, a, batch, key, True)[0])
+                        for a in (0.0, 0.1)]
+    assert warm[-0.5] == pytest.approx(warm[0.3])
+    # At temperature 0: the error before the squash, to the target pulled inside +-1.
+    dist = nets.parametric_action_distribution.create_dist(
+        nets.policy_network.apply(norm, params, batch.observation))
+    guided = np.array([1, 1, 0, 1, 0, 1], bool)
+    err = np.sum((np.asarray(dist.loc) - np.arctanh(CLONE_TARGET_LIMIT)) ** 2, -1)
+    assert warm[0.3][0] == pytest.approx(float(err[guided].mean()), rel=1e-5)
+    assert warm[0.3][1] != pytest.approx(warm[0.3][0])  # the entropy term counts
     after, aux = actor(params, norm, None, 0.1, batch, key, False)
-    assert float(after) != pytest.approx(float(warm)) and "clone/kept" in aux
+    assert float(after) != pytest.approx(warm[0.3][1]) and "clone/kept" in aux
+    assert "clone/log_prob" not in aux
     with pytest.raises(ValueError, match="bc_only_until=100 needs bc_weight"):
         dataclasses.replace(sac.tiny_preset(), bc_only_until=100).validate()
+
+
+def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
+    """A guide at full speed (+-1) cloned alone: with nothing raising the policy's
+    entropy, the temperature would climb without end (and the critic's targets with
+    it); with the warm start's entropy term it falls from its start, as in SAC."""
+    env = PointMassEnv()
+    cfg = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=32,
+                              num_timesteps=2048, num_evals=1, episode_length=16,
+                              guide_fraction=1.0, guide_until=10_000, guide_noise=0.0,
+                              min_replay_size=64, grad_updates_per_step=8, bc_weight=1.0,
+                              bc_only_until=2048, alpha_learning_rate=3e-3)
+    trainer = sac.make_trainer(env, cfg, guide=lambda s: jnp.sign(s.obs[..., 2:4]))
+    _, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
+    assert float(m["alpha"]) < cfg.init_alpha, float(m["alpha"])
+    assert float(m["critic_loss"]) < 10.0, float(m["critic_loss"])

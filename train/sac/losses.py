@@ -11,6 +11,13 @@ pulled back. Its weight is relative to the critic's scale (as in TD3+BC, Fujimot
 Gu 2021), so one setting serves rewards of any size. A critic that has only seen a
 policy which cannot finish the task may rate the guide below it everywhere; the warm
 start (cloning alone for a while) lets it first see a policy that does.
+
+The clone error is measured before the tanh squash, against the guide's action pulled
+inside the bounds (`CLONE_TARGET_LIMIT`): a guide at full speed asks for +-1, which a
+tanh policy reaches only as its mean runs off to infinity, and its log-probabilities
+(hence the entropy bonus in the critic's target) with it. The warm start keeps SAC's
+entropy term, so the temperature stays bounded: cloning alone, with no term that
+raises the policy's entropy, the temperature grows without limit and the critic with it.
 """
 
 from __future__ import annotations
@@ -27,6 +34,9 @@ from train.sac.replay import GUIDED
 
 Loss = Callable[..., Any]
 
+# The clone's targets are the guide's actions clipped to this magnitude (atanh 2.3).
+CLONE_TARGET_LIMIT = 0.98
+
 
 def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
                 discounting: float, action_size: int, bc_weight: float = 0.0,
@@ -36,8 +46,9 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
     takes a last argument ``clone_only`` (a bool). With ``bc_weight > 0`` it adds the
     clone term on transitions whose ``state_extras[GUIDED]`` is 1, and ``aux`` reports
     it (`clone_term`). With ``clone_warm_start``, while ``clone_only`` is true the actor
-    learns by cloning alone (every guided transition, no critic term): a warm start, so
-    that the critic has seen a policy that carries before the Q filter judges the guide.
+    learns by cloning alone (every guided transition, no critic term, SAC's entropy
+    term kept): a warm start, so that the critic has seen a policy that carries before
+    the Q filter judges the guide.
     """
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=reward_scaling, discounting=discounting,
@@ -50,11 +61,13 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
         sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
         if bc_weight == 0:
             return sac, {}
-        clone, aux, unfiltered_mse = _clone(networks, policy_params, normalizer_params,
-                                            q_params, transitions, q_filter=bc_q_filter)
+        clone, aux, unfiltered = _clone(networks, policy_params, normalizer_params,
+                                        q_params, transitions, q_filter=bc_q_filter,
+                                        key=key if clone_warm_start else None)
         loss = sac + bc_weight * clone
         if clone_warm_start:
-            loss = jnp.where(clone_only, unfiltered_mse, loss)
+            warm = unfiltered + alpha * aux.pop("clone/log_prob")
+            loss = jnp.where(clone_only, warm, loss)
         return loss, aux
 
     return alpha_loss, critic_loss, actor_loss_with_aux
@@ -63,12 +76,13 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
 def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
                normalizer_params: Any, q_params: Any, transitions: Any,
                q_filter: bool = True) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Mean over the batch's guided transitions of the squared distance between the
-    policy's mean action and the guide's, kept where min-Q rates the guide's action
-    higher (all of them without ``q_filter``), scaled by the critic's mean |Q| (no
-    gradient through the scale or the filter). 0 when the batch holds no guided
-    transition. Also returns what it did: ``clone/loss`` (the unweighted term),
-    ``clone/mse`` (the same without the |Q| scale),
+    """Mean over the batch's guided transitions of the squared distance, before the
+    tanh squash, between the policy's mean and the guide's action (clipped to
+    `CLONE_TARGET_LIMIT`), kept where min-Q rates the guide's action higher (all of
+    them without ``q_filter``), scaled by the critic's mean |Q| (no gradient through
+    the scale or the filter). 0 when the batch holds no guided transition. Also
+    returns what it did: ``clone/loss`` (the unweighted term), ``clone/mse`` (the
+    kept samples' squared error in action space, after the squash),
     ``clone/guided`` (the batch's guided share) and ``clone/kept`` (the share of guided
     transitions the filter kept: near 0 means the critic rejects the guide)."""
     term, aux, _ = _clone(networks, policy_params, normalizer_params, q_params,
@@ -77,23 +91,33 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
 
 
 def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_params: Any,
-           q_params: Any, transitions: Any, q_filter: bool
+           q_params: Any, transitions: Any, q_filter: bool, key: jax.Array | None = None
            ) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
-    """`clone_term` and, from the same forward passes, the unscaled squared clone error
-    over every guided transition (what the warm start minimises)."""
+    """`clone_term` and, from the same forward passes, the unscaled clone error over
+    every guided transition (what the warm start minimises); with ``key``, also the
+    batch's mean log-probability of a sampled action (``aux["clone/log_prob"]``, the
+    warm start's entropy term)."""
     obs, demo = transitions.observation, transitions.action
     guided = transitions.extras["state_extras"][GUIDED].astype(jnp.float32)
-    dist = networks.policy_network.apply(normalizer_params, policy_params, obs)
-    mean = networks.parametric_action_distribution.mode(dist)
+    dist_params = networks.policy_network.apply(normalizer_params, policy_params, obs)
+    action_dist = networks.parametric_action_distribution
+    loc = action_dist.create_dist(dist_params).loc
+    mean = action_dist.mode(dist_params)
     q_demo = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs, demo), -1)
     q_pi = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs,
                                             jax.lax.stop_gradient(mean)), -1)
     better = (q_demo > q_pi).astype(jnp.float32) if q_filter else jnp.ones_like(guided)
     keep = jax.lax.stop_gradient(guided * better)
     scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
-    sq = jnp.sum((mean - demo) ** 2, axis=-1)
+    target = jnp.arctanh(jnp.clip(demo, -CLONE_TARGET_LIMIT, CLONE_TARGET_LIMIT))
+    sq = jnp.sum((loc - target) ** 2, axis=-1)
     n_guided = jnp.maximum(jnp.sum(guided), 1.0)
     term = scale * jnp.sum(keep * sq) / n_guided
+    sq_action = jax.lax.stop_gradient(jnp.sum((mean - demo) ** 2, axis=-1))
     aux = {"clone/loss": term, "clone/guided": jnp.mean(guided),
-           "clone/kept": jnp.sum(keep) / n_guided, "clone/mse": jnp.sum(keep * sq) / n_guided}
+           "clone/kept": jnp.sum(keep) / n_guided,
+           "clone/mse": jnp.sum(keep * sq_action) / n_guided}
+    if key is not None:
+        raw = action_dist.sample_no_postprocessing(dist_params, key)
+        aux["clone/log_prob"] = jnp.mean(action_dist.log_prob(dist_params, raw))
     return term, aux, jnp.sum(guided * sq) / n_guided
