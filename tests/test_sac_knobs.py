@@ -257,12 +257,50 @@ def test_cloning_the_guide_brings_the_policy_closer_to_it():
     assert gaps[1] < 0.75 * gaps[0], gaps
 
 
+def test_relabelling_clones_the_guide_on_the_policys_own_states():
+    """bc_relabel stores the guide's action at every state (no guided episode needed)
+    and marks every row for the clone; the cloned policy ends nearer the guide."""
+    env = PointMassEnv()
+
+    def steer(obs: jax.Array) -> jax.Array:
+        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
+
+    base = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=32,
+                               num_timesteps=1024, num_evals=1, episode_length=16,
+                               min_replay_size=64, grad_updates_per_step=4)
+    with pytest.raises(ValueError, match="bc_relabel clones the guide's labels"):
+        dataclasses.replace(base, bc_relabel=True).validate()
+    with pytest.raises(ValueError, match="needs a guide policy"):
+        sac.make_trainer(env, dataclasses.replace(base, bc_weight=1.0, bc_relabel=True))
+    gaps = []
+    for w in (0.0, 5.0):
+        cfg = dataclasses.replace(base, bc_weight=w, bc_relabel=w > 0)
+        trainer = sac.make_trainer(env, cfg, guide=lambda state: steer(state.obs))
+        state, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
+        rows = jax.vmap(jax.vmap(trainer.replay.unravel))(state.replay.data)
+        obs = rows.observation.reshape(-1, 4)
+        stored = rows.observation[..., 0] != 0  # rows written (obs are never all zero)
+        if w:
+            extras = rows.extras["state_extras"]
+            assert float(m["train/guided"]) == 0.0 and float(m["clone/guided"]) == 1.0
+            np.testing.assert_allclose(extras["guide_action"][stored],
+                                       steer(rows.observation[stored]), atol=1e-6)
+            assert bool(jnp.all(extras["guided"][stored] == 1.0))
+        act = trainer.policy_fn(sac.policy_params(state), obs, jax.random.PRNGKey(0), True)
+        gaps.append(float(jnp.mean(jnp.abs(act - steer(obs)))))
+    assert gaps[1] < 0.75 * gaps[0], gaps
+
+
 def test_an_n_step_sample_is_guided_when_its_first_action_was():
     steps = _steps([1.0, 2.0, 4.0], [1, 1, 1], [0, 0, 0])
     steps.extras["state_extras"]["guided"] = jnp.array([1.0, 0.0, 0.0])
     assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 1.0
     steps.extras["state_extras"]["guided"] = jnp.array([0.0, 1.0, 1.0])
     assert float(_n_step(steps, 0.5).extras["state_extras"]["guided"]) == 0.0
+    # The guide's label too is the first state's.
+    steps.extras["state_extras"]["guide_action"] = jnp.array([[0.1], [0.2], [0.3]])
+    first = _n_step(steps, 0.5).extras["state_extras"]["guide_action"]
+    np.testing.assert_allclose(first, [0.1])
 
 
 def test_the_clone_warm_start_trains_the_actor_on_the_guide_alone():

@@ -70,6 +70,11 @@ class SACConfig:
     # seen a policy that cannot carry rates the guide's first steps of a carry below
     # keeping still, so the Q filter alone would drop them. 0: no warm start.
     bc_only_until: int = 0
+    # Clone the guide's action at every stored state, the policy's own included (DAgger,
+    # Ross et al. 2011): a cloned carry drifts off the guide's states, and only labels
+    # on the states the policy reaches teach it to recover. Needs a stateless guide
+    # (a pure function of the env state, as the scripted controller is) and bc_weight > 0.
+    bc_relabel: bool = False
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64
@@ -136,9 +141,11 @@ class SACConfig:
             problems.append(f"bc_weight must be >= 0 (got {self.bc_weight})")
         elif self.bc_only_until and not self.bc_weight > 0:
             problems.append(f"bc_only_until={self.bc_only_until} needs bc_weight > 0")
-        elif self.bc_weight > 0 and self.guide_fraction == 0:
+        elif self.bc_relabel and not self.bc_weight > 0:
+            problems.append("bc_relabel clones the guide's labels: it needs bc_weight > 0")
+        elif self.bc_weight > 0 and self.guide_fraction == 0 and not self.bc_relabel:
             problems.append(f"bc_weight={self.bc_weight} clones the guide's transitions: "
-                            "it needs guide_fraction > 0")
+                            "it needs guide_fraction > 0 (or bc_relabel)")
         if self.network_dtype not in ("float32", "bfloat16"):
             problems.append(f"network_dtype must be float32 or bfloat16 (got "
                             f"{self.network_dtype!r})")

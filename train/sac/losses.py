@@ -5,7 +5,8 @@ in Reinforcement Learning with Demonstrations"): guided exploration puts a grasp
 in the replay, but the actor climbs the critic's gradient from its own actions and
 rarely finds the grasp's narrow region, so the grasp is lost as soon as the guide lets
 go. The clone term pulls the policy's mean action towards the guide's on the stored
-guided transitions, and only where the critic rates the guide's action above the
+guided transitions (or, relabelling, towards the guide's action at every stored state:
+DAgger), and only where the critic rates the guide's action above the
 policy's (the Q filter), so a policy that has become better than its guide is not
 pulled back. Its weight is relative to the critic's scale (as in TD3+BC, Fujimoto and
 Gu 2021), so one setting serves rewards of any size. A critic that has only seen a
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
 
-from train.sac.replay import GUIDED
+from train.sac.replay import GUIDE_ACTION, GUIDED
 
 Loss = Callable[..., Any]
 
@@ -97,8 +98,10 @@ def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_pa
     every guided transition (what the warm start minimises); with ``key``, also the
     batch's mean log-probability of a sampled action (``aux["clone/log_prob"]``, the
     warm start's entropy term)."""
-    obs, demo = transitions.observation, transitions.action
-    guided = transitions.extras["state_extras"][GUIDED].astype(jnp.float32)
+    extras = transitions.extras["state_extras"]
+    # The guide's label where the run relabels every state, else its stored action.
+    obs, demo = transitions.observation, extras.get(GUIDE_ACTION, transitions.action)
+    guided = extras[GUIDED].astype(jnp.float32)
     dist_params = networks.policy_network.apply(normalizer_params, policy_params, obs)
     action_dist = networks.parametric_action_distribution
     loc = action_dist.create_dist(dist_params).loc

@@ -16,6 +16,9 @@ from jax.flatten_util import ravel_pytree
 # The state_extras key that marks a stored action the exploration guide chose (stored
 # only by runs that clone the guide, SACConfig.bc_weight > 0).
 GUIDED = "guided"
+# The state_extras key holding the guide's own action at the stored state, whoever
+# acted (stored only by runs that relabel, SACConfig.bc_relabel).
+GUIDE_ACTION = "guide_action"
 
 Transition = brax_types.Transition
 
@@ -150,9 +153,11 @@ def _n_step(steps: Transition, discounting: float) -> Transition:
     reward = jnp.sum(jnp.where(ended_before, 0.0, powers * steps.reward))
     at_last = jax.tree.map(lambda x: x[last], steps)
     extras = at_last.extras
-    if GUIDED in extras["state_extras"]:  # who chose the first step's action
-        extras = {**extras, "state_extras": {
-            **extras["state_extras"], GUIDED: steps.extras["state_extras"][GUIDED][0]}}
+    # Who chose the first step's action, and what the guide would have done there.
+    first = {k: v[0] for k, v in steps.extras["state_extras"].items()
+             if k in (GUIDED, GUIDE_ACTION)}
+    if first:
+        extras = {**extras, "state_extras": {**extras["state_extras"], **first}}
     return at_last._replace(extras=extras,
         observation=steps.observation[0], action=steps.action[0], reward=reward,
         discount=at_last.discount * powers[last])

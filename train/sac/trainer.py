@@ -37,7 +37,7 @@ from train.sac.networks import (
     make_policy_fn,
     with_random_switch,
 )
-from train.sac.replay import GUIDED, EnvMajorReplay, ReplayState, Transition
+from train.sac.replay import GUIDE_ACTION, GUIDED, EnvMajorReplay, ReplayState, Transition
 
 
 # --------------------------------------------------------------------------------------
@@ -236,7 +236,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     (one transition's) the trainer gets a ``relabel`` program that recomputes every
     stored reward, so a changed reward applies to the old experience too.
     ``guide(state) -> action`` (one env's state, deterministic) drives the first steps
-    of a share of training episodes when ``config.guide_fraction > 0``.
+    of a share of training episodes when ``config.guide_fraction > 0``, and labels
+    every stored state when ``config.bc_relabel``.
     """
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("data",))
@@ -245,9 +246,11 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     )
     config.validate(len(devices))
     guided = config.guide_fraction > 0
-    if guided and guide is None:
-        raise ValueError(f"guide_fraction={config.guide_fraction} needs a guide policy "
-                         "(make_trainer's guide=...): this caller has none")
+    relabel_guide = config.bc_relabel
+    if (guided or relabel_guide) and guide is None:
+        raise ValueError(f"guide_fraction={config.guide_fraction} / bc_relabel="
+                         f"{config.bc_relabel} needs a guide policy (make_trainer's "
+                         "guide=...): this caller has none")
     check_memory(env, config, devices, replay_extras)
     obs_size, act_size = env.observation_size, env.action_size
     if not isinstance(obs_size, int):
@@ -283,7 +286,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         extras={"state_extras": {"truncation": jnp.zeros((), jnp.float32), **{
             k: jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), reset_info[k])
             for k in replay_extras},
-            **({GUIDED: jnp.zeros((), jnp.float32)} if mark_guided else {})},
+            **({GUIDED: jnp.zeros((), jnp.float32)} if mark_guided else {}),
+            **({GUIDE_ACTION: jnp.zeros((act_size,), jnp.float32)} if relabel_guide
+               else {})},
             "policy_extras": {}},
     )
     flat_dummy, unravel = ravel_pytree(dummy)
@@ -366,23 +371,26 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         policy = make_policy((ts.normalizer, ts.policy_params), deterministic=False)
         actions, _ = policy(env_state.obs, k_pol)
         under_guide = state.guide > 0
+        labels = jax.vmap(guide)(env_state) if relabel_guide else None
         if guided:
             def guided_actions(policy_actions: jax.Array) -> jax.Array:
-                shown = jax.vmap(guide)(env_state)
+                shown = jax.vmap(guide)(env_state) if labels is None else labels
                 shown = shown + config.guide_noise * jax.random.normal(k_noise, shown.shape)
                 return jnp.where(under_guide[:, None], jnp.clip(shown, -1.0, 1.0),
                                  policy_actions)
 
             # The guide runs only while some env is under it (none after guide_until).
             actions = jax.lax.cond(jnp.any(under_guide), guided_actions, lambda a: a, actions)
+        # Relabelling clones the guide at every state: each row is marked for the clone.
+        marked = jnp.ones_like(under_guide) if relabel_guide else under_guide
         nstate = env.step(env_state, actions)
         tr = Transition(
             observation=env_state.obs, action=actions, reward=nstate.reward,
             discount=1 - nstate.done, next_observation=nstate.obs,
             extras={"policy_extras": {}, "state_extras": {
                 **{k: nstate.info[k] for k in ("truncation", *replay_extras)},
-                **({GUIDED: under_guide.astype(jnp.float32)} if mark_guided
-                   else {})}})
+                **({GUIDED: marked.astype(jnp.float32)} if mark_guided else {}),
+                **({GUIDE_ACTION: labels} if relabel_guide else {})}})
         return nstate, tr, under_guide
 
     # ---- one training step: env step, insert, SGD -----------------------------------
