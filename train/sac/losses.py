@@ -17,8 +17,9 @@ The clone error is measured before the tanh squash, against the guide's action p
 inside the bounds (`CLONE_TARGET_LIMIT`): a guide at full speed asks for +-1, which a
 tanh policy reaches only as its mean runs off to infinity, and its log-probabilities
 (hence the entropy bonus in the critic's target) with it. The warm start keeps SAC's
-entropy term, so the temperature stays bounded: cloning alone, with no term that
-raises the policy's entropy, the temperature grows without limit and the critic with it.
+entropy term for the policy's spread (not its mean, which follows the guide alone), so
+the temperature stays bounded: with no term that raises the policy's entropy, the
+temperature grows without limit while it clones, and the critic's targets with it.
 """
 
 from __future__ import annotations
@@ -121,6 +122,9 @@ def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_pa
            "clone/kept": jnp.sum(keep) / n_guided,
            "clone/mse": jnp.sum(keep * sq_action) / n_guided}
     if key is not None:
-        raw = action_dist.sample_no_postprocessing(dist_params, key)
-        aux["clone/log_prob"] = jnp.mean(action_dist.log_prob(dist_params, raw))
+        # The entropy term trains the spread only: the mean follows the guide alone.
+        loc_p, scale_p = jnp.split(dist_params, 2, axis=-1)
+        spread = jnp.concatenate([jax.lax.stop_gradient(loc_p), scale_p], axis=-1)
+        raw = action_dist.sample_no_postprocessing(spread, key)
+        aux["clone/log_prob"] = jnp.mean(action_dist.log_prob(spread, raw))
     return term, aux, jnp.sum(guided * sq) / n_guided
