@@ -304,9 +304,9 @@ def test_an_n_step_sample_is_guided_when_its_first_action_was():
 
 
 def test_the_clone_warm_start_trains_the_actor_on_the_guide_alone():
-    """While clone_only is set the actor's loss is the unfiltered clone error plus SAC's
-    entropy term, with no critic term; after it SAC's loss plus the filtered clone
-    term; refused without a clone weight."""
+    """While clone_only is set the actor's loss is the unfiltered clone error alone (no
+    critic or entropy term); after it SAC's loss plus the filtered clone term; refused
+    without a clone weight."""
     from train.sac.losses import CLONE_TARGET_LIMIT, make_losses
     from train.sac.networks import init_normalizer
 
@@ -328,18 +328,17 @@ def test_the_clone_warm_start_trains_the_actor_on_the_guide_alone():
     guided = np.array([1, 1, 0, 1, 0, 1], bool)
     err = np.sum((np.asarray(dist.loc) - np.arctanh(CLONE_TARGET_LIMIT)) ** 2, -1)
     assert warm[0.3][0] == pytest.approx(float(err[guided].mean()), rel=1e-5)
-    assert warm[0.3][1] != pytest.approx(warm[0.3][0])  # the entropy term counts
+    assert warm[0.3][1] == pytest.approx(warm[0.3][0])  # nor does the temperature
     after, aux = actor(params, norm, None, 0.1, batch, key, False)
     assert float(after) != pytest.approx(warm[0.3][1]) and "clone/kept" in aux
-    assert "clone/log_prob" not in aux
     with pytest.raises(ValueError, match="bc_only_until=100 needs bc_weight"):
         dataclasses.replace(sac.tiny_preset(), bc_only_until=100).validate()
 
 
 def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
-    """A guide at full speed (+-1) cloned alone: with nothing raising the policy's
-    entropy, the temperature would climb without end (and the critic's targets with
-    it); with the warm start's entropy term it falls from its start, as in SAC."""
+    """A guide at full speed (+-1) cloned alone: a tanh policy at those actions cannot
+    reach SAC's target entropy, so a free temperature climbs without end (and the
+    critic's targets with it); the warm start holds it at its start."""
     env = PointMassEnv()
     cfg = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=32,
                               num_timesteps=2048, num_evals=1, episode_length=16,
@@ -348,5 +347,5 @@ def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
                               bc_only_until=2048, alpha_learning_rate=3e-3)
     trainer = sac.make_trainer(env, cfg, guide=lambda s: jnp.sign(s.obs[..., 2:4]))
     _, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
-    assert float(m["alpha"]) < cfg.init_alpha, float(m["alpha"])
+    assert float(m["alpha"]) == pytest.approx(cfg.init_alpha), float(m["alpha"])
     assert float(m["critic_loss"]) < 10.0, float(m["critic_loss"])

@@ -16,10 +16,10 @@ start (cloning alone for a while) lets it first see a policy that does.
 The clone error is measured before the tanh squash, against the guide's action pulled
 inside the bounds (`CLONE_TARGET_LIMIT`): a guide at full speed asks for +-1, which a
 tanh policy reaches only as its mean runs off to infinity, and its log-probabilities
-(hence the entropy bonus in the critic's target) with it. The warm start keeps SAC's
-entropy term for the policy's spread (not its mean, which follows the guide alone), so
-the temperature stays bounded: with no term that raises the policy's entropy, the
-temperature grows without limit while it clones, and the critic's targets with it.
+(hence the entropy bonus in the critic's target) with it. While the warm start clones
+alone the trainer holds the temperature still: a mean at the guide's full-speed actions
+cannot reach SAC's target entropy through a tanh, so a free temperature would grow
+without limit, and the critic's targets with it.
 """
 
 from __future__ import annotations
@@ -48,9 +48,9 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
     takes a last argument ``clone_only`` (a bool). With ``bc_weight > 0`` it adds the
     clone term on transitions whose ``state_extras[GUIDED]`` is 1, and ``aux`` reports
     it (`clone_term`). With ``clone_warm_start``, while ``clone_only`` is true the actor
-    learns by cloning alone (every guided transition, no critic term, SAC's entropy
-    term kept): a warm start, so that the critic has seen a policy that carries before
-    the Q filter judges the guide.
+    learns by cloning alone (every guided transition, no critic or entropy term): a
+    warm start, so that the critic has seen a policy that carries before the Q filter
+    judges the guide.
     """
     alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
         networks, reward_scaling=reward_scaling, discounting=discounting,
@@ -64,12 +64,10 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
         if bc_weight == 0:
             return sac, {}
         clone, aux, unfiltered = _clone(networks, policy_params, normalizer_params,
-                                        q_params, transitions, q_filter=bc_q_filter,
-                                        key=key if clone_warm_start else None)
+                                        q_params, transitions, q_filter=bc_q_filter)
         loss = sac + bc_weight * clone
         if clone_warm_start:
-            warm = unfiltered + alpha * aux.pop("clone/log_prob")
-            loss = jnp.where(clone_only, warm, loss)
+            loss = jnp.where(clone_only, unfiltered, loss)
         return loss, aux
 
     return alpha_loss, critic_loss, actor_loss_with_aux
@@ -93,12 +91,10 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
 
 
 def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_params: Any,
-           q_params: Any, transitions: Any, q_filter: bool, key: jax.Array | None = None
+           q_params: Any, transitions: Any, q_filter: bool
            ) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
     """`clone_term` and, from the same forward passes, the unscaled clone error over
-    every guided transition (what the warm start minimises); with ``key``, also the
-    batch's mean log-probability of a sampled action (``aux["clone/log_prob"]``, the
-    warm start's entropy term)."""
+    every guided transition (what the warm start minimises)."""
     extras = transitions.extras["state_extras"]
     # The guide's label where the run relabels every state, else its stored action.
     obs, demo = transitions.observation, extras.get(GUIDE_ACTION, transitions.action)
@@ -121,10 +117,4 @@ def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_pa
     aux = {"clone/loss": term, "clone/guided": jnp.mean(guided),
            "clone/kept": jnp.sum(keep) / n_guided,
            "clone/mse": jnp.sum(keep * sq_action) / n_guided}
-    if key is not None:
-        # The entropy term trains the spread only: the mean follows the guide alone.
-        loc_p, scale_p = jnp.split(dist_params, 2, axis=-1)
-        spread = jnp.concatenate([jax.lax.stop_gradient(loc_p), scale_p], axis=-1)
-        raw = action_dist.sample_no_postprocessing(spread, key)
-        aux["clone/log_prob"] = jnp.mean(action_dist.log_prob(spread, raw))
     return term, aux, jnp.sum(guided * sq) / n_guided

@@ -248,9 +248,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     guided = config.guide_fraction > 0
     relabel_guide = config.bc_relabel
     if (guided or relabel_guide) and guide is None:
-        raise ValueError(f"guide_fraction={config.guide_fraction} / bc_relabel="
-                         f"{config.bc_relabel} needs a guide policy (make_trainer's "
-                         "guide=...): this caller has none")
+        what = f"guide_fraction={config.guide_fraction}" if guided else "bc_relabel"
+        raise ValueError(f"{what} needs a guide policy (make_trainer's guide=...): "
+                         "this caller has none")
     check_memory(env, config, devices, replay_extras)
     obs_size, act_size = env.observation_size, env.action_size
     if not isinstance(obs_size, int):
@@ -350,9 +350,15 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         c_loss, q_params, q_state = critic_update(
             ts.q_params, ts.policy_params, ts.normalizer, ts.target_q_params, alpha, batch,
             k_critic, optimizer_state=ts.q_opt_state)
+        clone_only = ts.env_steps < config.bc_only_until
         (p_loss, p_aux), policy_params, policy_state = actor_update(
             ts.policy_params, ts.normalizer, ts.q_params, alpha, batch, k_actor,
-            ts.env_steps < config.bc_only_until, optimizer_state=ts.policy_opt_state)
+            clone_only, optimizer_state=ts.policy_opt_state)
+        if config.bc_only_until > 0:
+            # Cloning alone, the temperature holds (train.sac.losses says why).
+            log_alpha, alpha_state = jax.tree.map(
+                lambda old, new: jnp.where(clone_only, old, new),
+                (ts.log_alpha, ts.alpha_opt_state), (log_alpha, alpha_state))
         target = jax.tree.map(lambda t, q: t * (1 - config.tau) + q * config.tau,
                               ts.target_q_params, q_params)
         ts = ts.replace(
