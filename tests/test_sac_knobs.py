@@ -344,7 +344,7 @@ def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
                               num_timesteps=2048, num_evals=1, episode_length=16,
                               guide_fraction=1.0, guide_until=10_000, guide_noise=0.0,
                               min_replay_size=64, grad_updates_per_step=8, bc_weight=1.0,
-                              bc_only_until=2048, alpha_learning_rate=3e-3)
+                              bc_only_until=4096, alpha_learning_rate=3e-3)
     trainer = sac.make_trainer(env, cfg, guide=lambda s: jnp.sign(s.obs[..., 2:4]))
     _, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
     assert float(m["alpha"]) == pytest.approx(cfg.init_alpha), float(m["alpha"])
