@@ -224,12 +224,14 @@ def gpu_config() -> PaperConfig:
         # The upper bound trains as long as the baseline it is compared with. Neither
         # the score alone, the guide alone nor the Q-filtered clone term taught it to
         # carry (BENCHMARKS.md, "The oracle"): half its episodes start under the
-        # scripted controller until 2.5M steps, its actor clones the guide (noise-free,
-        # as a clone of noisy actions is too imprecise to place the cup) alone for the
-        # first 1M steps, then beside SAC's own loss on every guided step (a critic
-        # that rates an unfinished carry below keeping still rejects the guide).
+        # scripted controller, its actor clones the guide (noise-free, as a clone of
+        # noisy actions is too imprecise to place the cup) alone for the first 1M
+        # steps, then beside SAC's own loss on every guided step (a critic that rates
+        # an unfinished carry below keeping still rejects the guide). Hand-overs stay
+        # up to a whole episode long to the end: as they shorten, the replay keeps
+        # only the guide's approaches and the clone of its carries is forgotten.
         oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7,
-                                       guide_fraction=0.5, guide_until=2_500_000,
+                                       guide_fraction=0.5, guide_until=100_000_000,
                                        guide_noise=0.0, bc_weight=1.0, bc_q_filter=False,
                                        bc_only_until=1_000_000),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
