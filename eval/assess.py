@@ -202,8 +202,8 @@ def main(argv: Any = None) -> dict[str, Any]:
     other = _policy_arg(cfg.against) if cfg.against else None
     # Every policy is assessed on the env its run trained on; the first run's decides.
     source = policy if policy is not None else other
-    env_config = (rd.make_env(rd.read_config(source)).config if source is not None
-                  else EnvConfig())
+    env_config = (rd.dataclass_from_dict(EnvConfig, rd.read_config(source).get("env") or {})
+                  if source is not None else EnvConfig())
     out = Path(cfg.out) if cfg.out else (policy / "assessment.json" if policy else
                                          Path("assessment_scripted.json"))
     assessor = Assessor(env_config, AssessConfig(
