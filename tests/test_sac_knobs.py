@@ -349,3 +349,41 @@ def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
     _, m = trainer.epoch(trainer.init(jax.random.PRNGKey(1), None), None)
     assert float(m["alpha"]) == pytest.approx(cfg.init_alpha), float(m["alpha"])
     assert float(m["critic_loss"]) < 10.0, float(m["critic_loss"])
+
+
+def test_offline_pretraining_clones_the_guide_before_rl():
+    """pretrain_updates clones the guide offline (DART noise, DAgger rounds on the
+    clone's own states) before the first SAC step: the fresh policy's deterministic
+    actions end far nearer the guide's, each round reports its loss and its rollouts'
+    success, and a run without a guide is refused."""
+    env = PointMassEnv()
+
+    def steer(obs: jax.Array) -> jax.Array:
+        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
+
+    base = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=64,
+                               num_timesteps=256, num_evals=1, episode_length=16,
+                               min_replay_size=64, pretrain_updates=300, pretrain_rounds=2,
+                               pretrain_episodes=32, pretrain_noise=0.3)
+    with pytest.raises(ValueError, match="pretrain_updates=300 needs a guide policy"):
+        sac.make_trainer(env, base)
+    with pytest.raises(ValueError, match="pretrain_noise must be >= 0"):
+        dataclasses.replace(base, pretrain_noise=-0.1).validate()
+    with pytest.raises(ValueError, match="pretrain_rounds .* >= 1"):
+        dataclasses.replace(base, pretrain_rounds=0).validate()
+    obs = jax.random.uniform(jax.random.PRNGKey(3), (512, 4), minval=-1.0, maxval=1.0)
+    obs = obs.at[:, 2:].multiply(0.4)  # targets within reach, as the env draws them
+    gaps = []
+    for updates in (0, 300):
+        cfg = dataclasses.replace(base, pretrain_updates=updates)
+        trainer = sac.make_trainer(env, cfg, guide=lambda state: steer(state.obs))
+        assert (trainer.pretrain is None) == (updates == 0)
+        state, rec = sac.run_pretrain(trainer, trainer.init(jax.random.PRNGKey(1), None), None)
+        if updates:
+            assert len(rec["pretrain/loss"]) == 2 and len(rec["pretrain/rollout_success"]) == 2
+            assert rec["pretrain/loss"][-1] < 0.5, rec
+        else:
+            assert rec == {}
+        act = trainer.policy_fn(sac.policy_params(state), obs, jax.random.PRNGKey(0), True)
+        gaps.append(float(jnp.mean(jnp.abs(act - steer(obs)))))
+    assert gaps[1] < 0.3 * gaps[0], gaps

@@ -68,7 +68,7 @@ from train.online.config import OnlineConfig
 from train.raters import ScoreConfig, label_pairs, resolve_pool, score_arrays
 from train.reward import TrainResult as RewardResult
 from train.reward import hand_step_stats, save_reward_model, train_reward_model
-from train.sac import Trainer, make_trainer, policy_params, save_policy_run
+from train.sac import Trainer, make_trainer, policy_params, run_pretrain, save_policy_run
 
 # Dataset arrays the query rollouts record that the reward refit does not need to see
 # as a reward term: the learned term was computed with the env's initial params.
@@ -247,6 +247,10 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
     key = jax.random.PRNGKey(sac_cfg.seed)
     init_fn, _ = trainer.compiled("init", key, params)
     state = init_fn(key, params)
+    state, pretrain_record = run_pretrain(trainer, state, params)
+    if pretrain_record:
+        log(f"online: cloned the guide offline: its rollouts' success "
+            f"{pretrain_record['pretrain/rollout_success']} by round")
     data = _Labels()
     rounds: list[dict[str, Any]] = []
     epochs: list[dict[str, Any]] = []

@@ -73,6 +73,7 @@ from train.sac.trainer import (
     make_trainer,
     policy_params,
     reschedule,
+    run_pretrain,
     steps_per_epoch,
 )
 
@@ -82,6 +83,7 @@ __all__ = [
     "ReplayState", "EnvMajorReplay",
     "TrainingState", "RunState", "Trainer", "make_trainer", "TooLargeError", "estimate_memory",
     "check_memory", "steps_per_epoch", "reschedule", "check_trainer_fits", "policy_params",
+    "run_pretrain",
     "check_source_run", "load_policy",
     "NonFiniteError", "TrainResult", "run_description", "train", "overoptimisation",
     "save_policy_run",

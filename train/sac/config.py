@@ -75,6 +75,16 @@ class SACConfig:
     # on the states the policy reaches teach it to recover. Needs a stateless guide
     # (a pure function of the env state, as the scripted controller is) and bc_weight > 0.
     bc_relabel: bool = False
+    # Offline cloning of the guide before RL's first step (the supervised stage of
+    # InstructGPT's recipe; DART and DAgger against compounding error): round 0 records
+    # pretrain_episodes of the guide acting with pretrain_noise, each later round as many
+    # of the clone's own, all labelled with the noise-free guide, and every round adds
+    # pretrain_updates SGD steps on all labels so far. A clone fitted beside SAC gets
+    # too few updates to place the cup. 0 updates: no pretraining. Needs a guide.
+    pretrain_updates: int = 0
+    pretrain_rounds: int = 3
+    pretrain_episodes: int = 128
+    pretrain_noise: float = 0.3
     seed: int = 0
     num_evals: int = 10  # epochs; one evaluation after each
     eval_episodes: int = 64
@@ -146,6 +156,12 @@ class SACConfig:
         elif self.bc_weight > 0 and self.guide_fraction == 0 and not self.bc_relabel:
             problems.append(f"bc_weight={self.bc_weight} clones the guide's transitions: "
                             "it needs guide_fraction > 0 (or bc_relabel)")
+        if self.pretrain_updates < 0 or self.pretrain_rounds < 1 or self.pretrain_episodes < 1:
+            problems.append(f"pretrain_updates must be >= 0 and pretrain_rounds and "
+                            f"pretrain_episodes >= 1 (got {self.pretrain_updates}, "
+                            f"{self.pretrain_rounds}, {self.pretrain_episodes})")
+        if not (math.isfinite(self.pretrain_noise) and self.pretrain_noise >= 0):
+            problems.append(f"pretrain_noise must be >= 0 (got {self.pretrain_noise})")
         if self.network_dtype not in ("float32", "bfloat16"):
             problems.append(f"network_dtype must be float32 or bfloat16 (got "
                             f"{self.network_dtype!r})")

@@ -34,6 +34,7 @@ from train.sac.trainer import (
     make_trainer,
     policy_params,
     reschedule,
+    run_pretrain,
 )
 
 
@@ -273,8 +274,16 @@ def train(
                     _check_init_from(Path(init_from), cfg, env)
                 if verbose:
                     print(f"[sac] {run_path} has no checkpoint yet; starting it over", flush=True)
+        pretrain_record: dict[str, Any] = {}
         if init_from is not None and not resume:
             state = _init_from_run(state, Path(init_from))
+        elif not resume:
+            state, pretrain_record = run_pretrain(trainer, state, reward_params)
+            if verbose and pretrain_record:
+                print(f"[sac] cloned the guide offline: loss "
+                      f"{pretrain_record['pretrain/loss']}, its rollouts' success "
+                      f"{pretrain_record['pretrain/rollout_success']} by round "
+                      f"({pretrain_record['time/pretrain_s']:.0f} s)", flush=True)
         if resume:
             assert ckpts is not None and run_path is not None
             state = _restore_state(ckpts, state, cfg.checkpoint_replay)
@@ -290,7 +299,8 @@ def train(
         epoch_fn, _ = trainer.compiled("epoch", state, reward_params)
         start_epoch = int(state.training.epoch)
         if start_epoch == 0 and not resume:
-            rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0)}
+            rec = {"step": 0, "epoch": 0, **_eval_record(trainer, state, reward_params, 0),
+                   **pretrain_record}
             _watch(rec, history, watch_key, watch_window, verbose)
             rec["walltime"] = time.perf_counter() - t_start
             rec["time/compile_s"] = compile_s

@@ -90,6 +90,19 @@ def clone_term(networks: sac_networks.SACNetworks, policy_params: Any,
     return term, aux
 
 
+def clone_error(networks: sac_networks.SACNetworks, policy_params: Any,
+                normalizer_params: Any, obs: jax.Array, demo: jax.Array
+                ) -> tuple[jax.Array, jax.Array]:
+    """Per sample: the squared distance before the tanh squash between the policy's
+    mean and ``demo`` clipped to `CLONE_TARGET_LIMIT` (what cloning minimises), and the
+    policy's mean action (after the squash)."""
+    dist_params = networks.policy_network.apply(normalizer_params, policy_params, obs)
+    action_dist = networks.parametric_action_distribution
+    loc = action_dist.create_dist(dist_params).loc
+    target = jnp.arctanh(jnp.clip(demo, -CLONE_TARGET_LIMIT, CLONE_TARGET_LIMIT))
+    return jnp.sum((loc - target) ** 2, axis=-1), action_dist.mode(dist_params)
+
+
 def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_params: Any,
            q_params: Any, transitions: Any, q_filter: bool
            ) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
@@ -99,18 +112,13 @@ def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_pa
     # The guide's label where the run relabels every state, else its stored action.
     obs, demo = transitions.observation, extras.get(GUIDE_ACTION, transitions.action)
     guided = extras[GUIDED].astype(jnp.float32)
-    dist_params = networks.policy_network.apply(normalizer_params, policy_params, obs)
-    action_dist = networks.parametric_action_distribution
-    loc = action_dist.create_dist(dist_params).loc
-    mean = action_dist.mode(dist_params)
+    sq, mean = clone_error(networks, policy_params, normalizer_params, obs, demo)
     q_demo = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs, demo), -1)
     q_pi = jnp.min(networks.q_network.apply(normalizer_params, q_params, obs,
                                             jax.lax.stop_gradient(mean)), -1)
     better = (q_demo > q_pi).astype(jnp.float32) if q_filter else jnp.ones_like(guided)
     keep = jax.lax.stop_gradient(guided * better)
     scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
-    target = jnp.arctanh(jnp.clip(demo, -CLONE_TARGET_LIMIT, CLONE_TARGET_LIMIT))
-    sq = jnp.sum((loc - target) ** 2, axis=-1)
     n_guided = jnp.maximum(jnp.sum(guided), 1.0)
     term = scale * jnp.sum(keep * sq) / n_guided
     sq_action = jax.lax.stop_gradient(jnp.sum((mean - demo) ** 2, axis=-1))

@@ -39,6 +39,9 @@ from train.sac.networks import (
 )
 from train.sac.replay import GUIDE_ACTION, GUIDED, EnvMajorReplay, ReplayState, Transition
 
+# The least observation spread the pretraining's normaliser divides by.
+PRETRAIN_STD_FLOOR = 0.01
+
 
 # --------------------------------------------------------------------------------------
 # State records
@@ -100,6 +103,9 @@ class Trainer:
     # make_trainer was given a relabel function (see `EnvMajorReplay.relabel`).
     relabel: Callable[[RunState, PyTree], RunState] | None = None
     replay: EnvMajorReplay | None = None  # the buffer's layout (to read stored transitions)
+    # (state, reward_params) -> (state, metrics): the offline clone of the guide a fresh
+    # run starts with (`SACConfig.pretrain_updates`); None when the config has none.
+    pretrain: Callable[[RunState, PyTree], tuple[RunState, dict[str, Any]]] | None = None
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -247,8 +253,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     config.validate(len(devices))
     guided = config.guide_fraction > 0
     relabel_guide = config.bc_relabel
-    if (guided or relabel_guide) and guide is None:
-        what = f"guide_fraction={config.guide_fraction}" if guided else "bc_relabel"
+    if (guided or relabel_guide or config.pretrain_updates) and guide is None:
+        what = (f"guide_fraction={config.guide_fraction}" if guided else "bc_relabel"
+                if relabel_guide else f"pretrain_updates={config.pretrain_updates}")
         raise ValueError(f"{what} needs a guide policy (make_trainer's guide=...): "
                          "this caller has none")
     check_memory(env, config, devices, replay_extras)
@@ -338,6 +345,71 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         env_state = shard_envs(wrapped_env(reward_params).reset(jax.random.split(k_env, E)))
         return RunState(training=training, env_state=env_state, replay=replay.init(), key=key,
                         guide=draw_guide(k_guide, zero))
+
+    # ---- the offline clone before RL (SACConfig.pretrain_*) -------------------------
+    def pretrain(state: RunState, reward_params: PyTree) -> tuple[RunState, dict[str, Any]]:
+        R, P = config.pretrain_rounds, config.pretrain_episodes
+        env_ = ro.bind_reward_params(env, reward_params)  # fixed horizon T, no resets
+        labeller = jax.vmap(guide)
+        rows = P * T
+        ts = state.training
+
+        def record_round(ts: TrainingState, r: jax.Array, key: jax.Array):
+            """Round r's (obs, labels) [P * T, ...] and its episodes' final success:
+            the guide acts in round 0, the clone's mean after; both with noise."""
+            k_reset, k_steps = jax.random.split(key)
+            s0 = jax.vmap(env_.reset)(jax.random.split(k_reset, P))
+            clone = make_policy((ts.normalizer, ts.policy_params), deterministic=True)
+
+            def policy_step(c: Any, s: Any, k: jax.Array) -> tuple[Any, jax.Array]:
+                label = labeller(s)
+                mean = jnp.where(r == 0, label, clone(s.obs, k)[0])
+                noise = config.pretrain_noise * jax.random.normal(k, mean.shape)
+                return c, jnp.clip(mean + noise, -1.0, 1.0)
+
+            def record(s2: Any, _: jax.Array) -> dict[str, jax.Array]:
+                return {"obs": s2.obs, "label": labeller(s2), "success": s2.metrics["success"]}
+
+            _, recs = ro.scan_episodes(env_, s0, jax.random.split(k_steps, T), policy_step,
+                                       record)
+            obs = jnp.concatenate([s0.obs[None], recs["obs"][:-1]]).reshape(rows, obs_size)
+            label = jnp.concatenate([labeller(s0)[None], recs["label"][:-1]])
+            return obs, label.reshape(rows, act_size), jnp.mean(recs["success"][-1])
+
+        def clone_loss(params: PyTree, norm: Any, obs: jax.Array, label: jax.Array):
+            return jnp.mean(sac_losses.clone_error(networks, params, norm, obs, label)[0])
+
+        def one_round(carry: tuple, r: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
+            ts, data_obs, data_label, key = carry
+            key, k_round, k_sgd = jax.random.split(key, 3)
+            obs, label, success = record_round(ts, r, k_round)
+            data_obs = jax.lax.dynamic_update_slice_in_dim(data_obs, obs, r * rows, 0)
+            data_label = jax.lax.dynamic_update_slice_in_dim(data_label, label, r * rows, 0)
+            # A floor under the spread: the guide holds some inputs (the wrist) nearly
+            # constant, and dividing a clone's deviation there by ~0 derails it.
+            norm = running_statistics.update(ts.normalizer, obs, std_min_value=PRETRAIN_STD_FLOOR)
+
+            def sgd(c: tuple, k: jax.Array) -> tuple[tuple, jax.Array]:
+                params, opt_state = c
+                i = jax.random.randint(k, (config.batch_size,), 0, (r + 1) * rows)
+                loss, grad = jax.value_and_grad(clone_loss)(params, norm, data_obs[i],
+                                                            data_label[i])
+                updates, opt_state = policy_opt.update(grad, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), loss
+
+            (params, opt_state), losses = jax.lax.scan(
+                sgd, (ts.policy_params, ts.policy_opt_state),
+                jax.random.split(k_sgd, config.pretrain_updates))
+            ts = ts.replace(policy_params=params, policy_opt_state=opt_state, normalizer=norm)
+            return (ts, data_obs, data_label, key), {"loss": losses[-1],
+                                                     "rollout_success": success}
+
+        data = (jnp.zeros((R * rows, obs_size), jnp.float32),
+                jnp.zeros((R * rows, act_size), jnp.float32))
+        key, k_pre = jax.random.split(state.key)
+        (ts, _, _, _), per_round = jax.lax.scan(one_round, (ts, *data, k_pre), jnp.arange(R))
+        metrics = {f"pretrain/{k}": v for k, v in per_round.items()}
+        return state.replace(training=ts, key=key), metrics
 
     # ---- one SGD step (brax's, with pmap_axis_name=None: XLA does the all-reduce) --
     def sgd_step(carry: tuple[TrainingState, jax.Array], batch: Transition):
@@ -524,7 +596,27 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             relabel, in_shardings=(state_sharding, replicated), out_shardings=state_sharding,
             donate_argnums=(0,)),
         replay=replay,
+        pretrain=None if not config.pretrain_updates else jax.jit(
+            pretrain, in_shardings=(state_sharding, replicated),
+            out_shardings=(state_sharding, replicated), donate_argnums=(0,)),
     )
+
+
+def run_pretrain(trainer: Trainer, state: RunState, reward_params: PyTree
+                 ) -> tuple[RunState, dict[str, Any]]:
+    """A fresh run's state after the offline clone (`SACConfig.pretrain_updates`), and
+    a record of it: each round's last clone loss and its rollouts' success (round 0:
+    the noisy guide; later rounds: the noisy clone). Unchanged without pretraining."""
+    if trainer.pretrain is None:
+        return state, {}
+    t0 = time.perf_counter()
+    fn, compile_s = trainer.compiled("pretrain", state, reward_params)
+    state, m = fn(state, reward_params)
+    m = jax.device_get(m)
+    return state, {"pretrain/loss": [float(x) for x in m["pretrain/loss"]],
+                   "pretrain/rollout_success": [float(x) for x in m["pretrain/rollout_success"]],
+                   "time/pretrain_s": time.perf_counter() - t0,
+                   "time/pretrain_compile_s": compile_s}
 
 
 def policy_params(state: RunState) -> tuple[Any, Any]:
