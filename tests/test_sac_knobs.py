@@ -355,7 +355,8 @@ def test_offline_pretraining_clones_the_guide_before_rl():
     """pretrain_updates clones the guide offline (DART noise, DAgger rounds on the
     clone's own states) before the first SAC step: the fresh policy's deterministic
     actions end far nearer the guide's, each round reports its loss and its rollouts'
-    success, and a run without a guide is refused."""
+    success, its spread shrinks to the clone's error, and a run without a guide is
+    refused."""
     env = PointMassEnv()
 
     def steer(obs: jax.Array) -> jax.Array:
@@ -373,7 +374,7 @@ def test_offline_pretraining_clones_the_guide_before_rl():
         dataclasses.replace(base, pretrain_rounds=0).validate()
     obs = jax.random.uniform(jax.random.PRNGKey(3), (512, 4), minval=-1.0, maxval=1.0)
     obs = obs.at[:, 2:].multiply(0.4)  # targets within reach, as the env draws them
-    gaps = []
+    gaps, spreads = [], []
     for updates in (0, 300):
         cfg = dataclasses.replace(base, pretrain_updates=updates)
         trainer = sac.make_trainer(env, cfg, guide=lambda state: steer(state.obs))
@@ -386,4 +387,10 @@ def test_offline_pretraining_clones_the_guide_before_rl():
             assert rec == {}
         act = trainer.policy_fn(sac.policy_params(state), obs, jax.random.PRNGKey(0), True)
         gaps.append(float(jnp.mean(jnp.abs(act - steer(obs)))))
+        # The spread is fitted too: SAC explores around the clone as widely as it errs.
+        norm, params = sac.policy_params(state)
+        dist = trainer.networks.parametric_action_distribution.create_dist(
+            trainer.networks.policy_network.apply(norm, params, obs))
+        spreads.append(float(jnp.mean(dist.scale)))
     assert gaps[1] < 0.3 * gaps[0], gaps
+    assert spreads[1] < 0.75 * spreads[0], spreads

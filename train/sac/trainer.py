@@ -377,7 +377,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             return obs, label.reshape(rows, act_size), jnp.mean(recs["success"][-1])
 
         def clone_loss(params: PyTree, norm: Any, obs: jax.Array, label: jax.Array):
-            return jnp.mean(sac_losses.clone_error(networks, params, norm, obs, label)[0])
+            return (jnp.mean(sac_losses.clone_error(networks, params, norm, obs, label)[0])
+                    + sac_losses.clone_spread_error(networks, params, norm, obs, label))
 
         def one_round(carry: tuple, r: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
             ts, data_obs, data_label, key = carry
