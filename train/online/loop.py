@@ -249,8 +249,12 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
     state = init_fn(key, params)
     state, pretrain_record = run_pretrain(trainer, state, params)
     if pretrain_record:
+        clone = trainer.evaluation(policy_params(state), params, sac_cfg.eval_episodes,
+                                   seed=sac_cfg.seed * 100_003 + 1)
+        pretrain_record["pretrain/eval"] = clone.to_dict()
         log(f"online: cloned the guide offline: its rollouts' success "
-            f"{pretrain_record['pretrain/rollout_success']} by round")
+            f"{pretrain_record['pretrain/rollout_success']} by round, the clone's own "
+            f"{clone.success_rate:.2f} ({pretrain_record['time/pretrain_s']:.0f} s)")
     data = _Labels()
     rounds: list[dict[str, Any]] = []
     epochs: list[dict[str, Any]] = []
@@ -388,6 +392,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         # Compiled by this run (0 when an earlier run's programs were reused).
         "programs_compiled": len(trainer._compiled) - compiled_before,
         "time/compile_s": compile_s, "time/total_s": time.perf_counter() - t_start,
+        **pretrain_record,
     }
     if last_fit is not None:
         save_reward_model(out / "reward_model", dataclasses.replace(
