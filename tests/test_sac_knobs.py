@@ -394,3 +394,34 @@ def test_offline_pretraining_clones_the_guide_before_rl():
         spreads.append(float(jnp.mean(dist.scale)))
     assert gaps[1] < 0.3 * gaps[0], gaps
     assert spreads[1] < 0.75 * spreads[0], spreads
+
+
+def test_the_clone_term_keeps_sampling_the_pretrainings_demonstrations():
+    """With bc_weight, the pretraining's labelled states stay in the run's state and
+    the clone term samples them beside SAC's loss (reported as clone/demo_loss): an
+    epoch of SAC leaves the clone near the guide, and a checkpoint holds the
+    demonstrations (a resumed run clones them still)."""
+    env = PointMassEnv()
+
+    def steer(obs: jax.Array) -> jax.Array:
+        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
+
+    cfg = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=64,
+                              num_timesteps=512, num_evals=1, episode_length=16,
+                              min_replay_size=64, grad_updates_per_step=4, bc_weight=1.0,
+                              bc_q_filter=False, pretrain_updates=300, pretrain_rounds=2,
+                              pretrain_episodes=32, pretrain_noise=0.3)
+    cfg.validate()  # pretraining alone gives the clone term its labels
+    trainer = sac.make_trainer(env, cfg, guide=lambda state: steer(state.obs))
+    state, _ = sac.run_pretrain(trainer, trainer.init(jax.random.PRNGKey(1), None), None)
+    obs, labels = (np.asarray(x) for x in state.demos)  # the epoch donates the state
+    assert obs.shape == (2 * 32 * 16, 4)
+    np.testing.assert_allclose(labels, steer(obs), atol=1e-6)
+    probe = obs[::7]
+    state, m = trainer.epoch(state, None)
+    assert float(m["clone/demo_loss"]) > 0
+    act = trainer.policy_fn(sac.policy_params(state), probe, jax.random.PRNGKey(0), True)
+    assert float(jnp.mean(jnp.abs(act - steer(probe)))) < 0.25
+    from train.sac.checkpoint import _checkpoint_items
+    items = _checkpoint_items(state, with_replay=False)
+    np.testing.assert_array_equal(items["train"]["demos"][0], obs)

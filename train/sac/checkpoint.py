@@ -35,6 +35,8 @@ def _checkpoint_items(state: RunState, with_replay: bool) -> dict[str, Any]:
                    "policy_params": state.training.policy_params},
         "train": {"training": _nonempty(state.training), "key": state.key},
     }
+    if state.demos[0].shape[0] > 1:  # the pretraining's demonstrations: learner data
+        items["train"]["demos"] = state.demos
     if with_replay:
         items["rollout"] = {"env_state": _nonempty(state.env_state),
                             "replay": _nonempty(state.replay), "guide": state.guide}
@@ -52,7 +54,8 @@ def _restore_state(ckpts: rd.Checkpoints, state: RunState, with_replay: bool) ->
     else:
         restored = ckpts.restore(None, items)
     out = state.replace(training=_fill_nonempty(state.training, restored["train"]["training"]),
-                        key=restored["train"]["key"])
+                        key=restored["train"]["key"],
+                        demos=tuple(restored["train"].get("demos", state.demos)))
     if with_replay:
         out = out.replace(
             env_state=_fill_nonempty(state.env_state, restored["rollout"]["env_state"]),

@@ -80,7 +80,9 @@ class SACConfig:
     # pretrain_episodes of the guide acting with pretrain_noise, each later round as many
     # of the clone's own, all labelled with the noise-free guide, and every round adds
     # pretrain_updates SGD steps on all labels so far. A clone fitted beside SAC gets
-    # too few updates to place the cup. 0 updates: no pretraining. Needs a guide.
+    # too few updates to place the cup. With bc_weight > 0 the clone term keeps
+    # sampling these labels beside SAC's loss. 0 updates: no pretraining. Needs a
+    # guide. A fine-tune (init_from) starts from its source and does not pretrain.
     pretrain_updates: int = 0
     pretrain_rounds: int = 3
     pretrain_episodes: int = 128
@@ -153,9 +155,10 @@ class SACConfig:
             problems.append(f"bc_only_until={self.bc_only_until} needs bc_weight > 0")
         elif self.bc_relabel and not self.bc_weight > 0:
             problems.append("bc_relabel clones the guide's labels: it needs bc_weight > 0")
-        elif self.bc_weight > 0 and self.guide_fraction == 0 and not self.bc_relabel:
+        elif (self.bc_weight > 0 and self.guide_fraction == 0 and not self.bc_relabel
+              and not self.pretrain_updates):
             problems.append(f"bc_weight={self.bc_weight} clones the guide's transitions: "
-                            "it needs guide_fraction > 0 (or bc_relabel)")
+                            "it needs guide_fraction > 0 (or bc_relabel, or pretraining)")
         if self.pretrain_updates < 0 or self.pretrain_rounds < 1 or self.pretrain_episodes < 1:
             problems.append(f"pretrain_updates must be >= 0 and pretrain_rounds and "
                             f"pretrain_episodes >= 1 (got {self.pretrain_updates}, "

@@ -58,13 +58,21 @@ def make_losses(networks: sac_networks.SACNetworks, *, reward_scaling: float,
 
     def actor_loss_with_aux(policy_params: Any, normalizer_params: Any, q_params: Any,
                             alpha: jax.Array, transitions: Any, key: jax.Array,
-                            clone_only: jax.Array | bool = False
+                            clone_only: jax.Array | bool = False,
+                            demos: tuple[jax.Array, jax.Array] | None = None
                             ) -> tuple[jax.Array, dict[str, jax.Array]]:
         sac = actor_loss(policy_params, normalizer_params, q_params, alpha, transitions, key)
         if bc_weight == 0:
             return sac, {}
         clone, aux, unfiltered = _clone(networks, policy_params, normalizer_params,
                                         q_params, transitions, q_filter=bc_q_filter)
+        if demos is not None:
+            # Demonstrations are cloned unfiltered, at the replay clone term's scale.
+            demo_sq = jnp.mean(clone_error(networks, policy_params, normalizer_params,
+                                           *demos)[0])
+            clone = clone + aux["clone/scale"] * demo_sq
+            unfiltered = unfiltered + demo_sq
+            aux = {**aux, "clone/demo_loss": demo_sq}
         loss = sac + bc_weight * clone
         if clone_warm_start:
             loss = jnp.where(clone_only, unfiltered, loss)
@@ -141,7 +149,7 @@ def _clone(networks: sac_networks.SACNetworks, policy_params: Any, normalizer_pa
     n_guided = jnp.maximum(jnp.sum(guided), 1.0)
     term = scale * jnp.sum(keep * sq) / n_guided
     sq_action = jax.lax.stop_gradient(jnp.sum((mean - demo) ** 2, axis=-1))
-    aux = {"clone/loss": term, "clone/guided": jnp.mean(guided),
+    aux = {"clone/loss": term, "clone/guided": jnp.mean(guided), "clone/scale": scale,
            "clone/kept": jnp.sum(keep) / n_guided,
            "clone/mse": jnp.sum(keep * sq_action) / n_guided}
     return term, aux, jnp.sum(guided * sq) / n_guided

@@ -74,6 +74,10 @@ class RunState:
     # [num_envs] int32: steps of each env's episode the guide still drives (all 0
     # without guided exploration; see SACConfig.guide_fraction).
     guide: jax.Array
+    # (obs [N, D], labels [N, A]): the pretraining's labelled states, which the clone
+    # term keeps sampling beside SAC's loss (Nair et al.'s demonstration buffer: fitted
+    # on the replay alone, the clone forgets them); one zero row without pretraining.
+    demos: tuple[jax.Array, jax.Array]
 
 
 # --------------------------------------------------------------------------------------
@@ -253,7 +257,10 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     config.validate(len(devices))
     guided = config.guide_fraction > 0
     relabel_guide = config.bc_relabel
-    if (guided or relabel_guide or config.pretrain_updates) and guide is None:
+    pretraining = config.pretrain_updates > 0
+    # The clone term also samples the pretraining's demonstrations (RunState.demos).
+    clone_demos = pretraining and config.bc_weight > 0
+    if (guided or relabel_guide or pretraining) and guide is None:
         what = (f"guide_fraction={config.guide_fraction}" if guided else "bc_relabel"
                 if relabel_guide else f"pretrain_updates={config.pretrain_updates}")
         raise ValueError(f"{what} needs a guide policy (make_trainer's guide=...): "
@@ -343,8 +350,12 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             normalizer=init_normalizer(obs_size), env_steps=zero, grad_steps=zero, epoch=zero,
         )
         env_state = shard_envs(wrapped_env(reward_params).reset(jax.random.split(k_env, E)))
+        n_demos = max(config.pretrain_rounds * config.pretrain_episodes * T, 1) if pretraining \
+            else 1
+        demos = (jnp.zeros((n_demos, obs_size), jnp.float32),
+                 jnp.zeros((n_demos, act_size), jnp.float32))
         return RunState(training=training, env_state=env_state, replay=replay.init(), key=key,
-                        guide=draw_guide(k_guide, zero))
+                        guide=draw_guide(k_guide, zero), demos=demos)
 
     # ---- the offline clone before RL (SACConfig.pretrain_*) -------------------------
     def pretrain(state: RunState, reward_params: PyTree) -> tuple[RunState, dict[str, Any]]:
@@ -408,14 +419,20 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         data = (jnp.zeros((R * rows, obs_size), jnp.float32),
                 jnp.zeros((R * rows, act_size), jnp.float32))
         key, k_pre = jax.random.split(state.key)
-        (ts, _, _, _), per_round = jax.lax.scan(one_round, (ts, *data, k_pre), jnp.arange(R))
+        (ts, obs, label, _), per_round = jax.lax.scan(one_round, (ts, *data, k_pre),
+                                                      jnp.arange(R))
         metrics = {f"pretrain/{k}": v for k, v in per_round.items()}
-        return state.replace(training=ts, key=key), metrics
+        return state.replace(training=ts, key=key, demos=(obs, label)), metrics
 
     # ---- one SGD step (brax's, with pmap_axis_name=None: XLA does the all-reduce) --
-    def sgd_step(carry: tuple[TrainingState, jax.Array], batch: Transition):
+    def sgd_step(demos: tuple[jax.Array, jax.Array], carry: tuple[TrainingState, jax.Array],
+                 batch: Transition):
         ts, key = carry
-        key, k_alpha, k_critic, k_actor = jax.random.split(key, 4)
+        key, k_alpha, k_critic, k_actor, k_demo = jax.random.split(key, 5)
+        demo_batch = None
+        if clone_demos:
+            i = jax.random.randint(k_demo, (config.batch_size,), 0, demos[0].shape[0])
+            demo_batch = (demos[0][i], demos[1][i])
         a_loss, log_alpha, alpha_state = alpha_update(
             ts.log_alpha, ts.policy_params, ts.normalizer, batch, k_alpha,
             optimizer_state=ts.alpha_opt_state)
@@ -426,7 +443,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         clone_only = ts.env_steps < config.bc_only_until
         (p_loss, p_aux), policy_params, policy_state = actor_update(
             ts.policy_params, ts.normalizer, ts.q_params, alpha, batch, k_actor,
-            clone_only, optimizer_state=ts.policy_opt_state)
+            clone_only, demo_batch, optimizer_state=ts.policy_opt_state)
         if config.bc_only_until > 0:
             # Cloning alone, the temperature holds (train.sac.losses says why).
             log_alpha, alpha_state = jax.tree.map(
@@ -497,7 +514,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         def run_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
             batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, minibatch_sh),
                                  replay.sample(buf, k_sample))
-            (ts, _), losses = jax.lax.scan(sgd_step, (ts, k_sgd), batch)
+            (ts, _), losses = jax.lax.scan(lambda c, b: sgd_step(state.demos, c, b),
+                                           (ts, k_sgd), batch)
             return ts, losses
 
         def skip_sgd(ts: TrainingState) -> tuple[TrainingState, dict[str, jax.Array]]:
@@ -526,7 +544,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
         bad["observation"] = jnp.any(~jnp.isfinite(tr.next_observation))
         step_m["bad"] = bad
         return RunState(training=ts, env_state=env_state, replay=buf, key=key,
-                        guide=shard_envs(guide_left)), step_m
+                        guide=shard_envs(guide_left), demos=state.demos), step_m
 
     # ---- one epoch -------------------------------------------------------------------
     def epoch(state: RunState, reward_params: PyTree) -> tuple[RunState, dict[str, Any]]:
@@ -571,6 +589,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
                            size=replicated),
         key=replicated,
         guide=batch_sh,
+        demos=(replicated, replicated),
     )
     rollout = ro.make_rollout(env, with_random_switch(policy_fn), config.eval_episodes, T,
                               config.deterministic_eval, mesh=mesh)
@@ -597,7 +616,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             relabel, in_shardings=(state_sharding, replicated), out_shardings=state_sharding,
             donate_argnums=(0,)),
         replay=replay,
-        pretrain=None if not config.pretrain_updates else jax.jit(
+        pretrain=None if not pretraining else jax.jit(
             pretrain, in_shardings=(state_sharding, replicated),
             out_shardings=(state_sharding, replicated), donate_argnums=(0,)),
     )
