@@ -223,17 +223,22 @@ def gpu_config() -> PaperConfig:
         finetune_sac=dataclasses.replace(base, num_timesteps=1_000_000, num_evals=2),
         # The upper bound trains as long as the baseline it is compared with. Neither
         # the score alone, the guide alone nor the Q-filtered clone term taught it to
-        # carry (BENCHMARKS.md, "The oracle"): half its episodes start under the
-        # scripted controller, its actor clones the guide (noise-free, as a clone of
-        # noisy actions is too imprecise to place the cup) alone for the first 1M
-        # steps, then beside SAC's own loss on every guided step (a critic that rates
-        # an unfinished carry below keeping still rejects the guide). Hand-overs stay
-        # up to a whole episode long to the end: as they shorten, the replay keeps
-        # only the guide's approaches and the clone of its carries is forgotten.
+        # carry (BENCHMARKS.md, "The oracle"). Its actor starts as an offline clone of
+        # the noise-free scripted controller (3 rounds, DAgger after the first), whose
+        # labelled states the clone term keeps sampling, unfiltered, beside SAC's
+        # loss, with the guide's label at every stored state (a clone refitted on the
+        # replay alone forgot what it had learned); for its first 0.5M steps the actor
+        # only clones, so the critic has learned the clone's returns before its
+        # gradients reach the actor. Half its episodes
+        # start under the guide, hand-overs up to a whole episode long to the end, so
+        # the replay keeps carries (BENCHMARKS.md, "The clone before RL").
         oracle_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7,
                                        guide_fraction=0.5, guide_until=100_000_000,
                                        guide_noise=0.0, bc_weight=1.0, bc_q_filter=False,
-                                       bc_only_until=1_000_000),
+                                       bc_relabel=True, bc_only_until=500_000,
+                                       pretrain_updates=24_000, pretrain_rounds=3,
+                                       pretrain_episodes=1024, pretrain_noise=0.0,
+                                       init_alpha=0.1),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
         online=online_presets["gpu"](),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
