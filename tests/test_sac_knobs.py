@@ -351,17 +351,18 @@ def test_cloning_a_saturated_guide_alone_keeps_the_temperature_bounded():
     assert float(m["critic_loss"]) < 10.0, float(m["critic_loss"])
 
 
+def _steer(obs: jax.Array) -> jax.Array:
+    """A near-optimal guide of the point mass: towards the target, saturated."""
+    return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
+
+
 def test_offline_pretraining_clones_the_guide_before_rl():
     """pretrain_updates clones the guide offline (DART noise, DAgger rounds on the
     clone's own states) before the first SAC step: the fresh policy's deterministic
     actions end far nearer the guide's, each round reports its loss and its rollouts'
     success, its spread shrinks to the clone's error, and a run without a guide is
     refused."""
-    env = PointMassEnv()
-
-    def steer(obs: jax.Array) -> jax.Array:
-        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
-
+    env, steer = PointMassEnv(), _steer
     base = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=64,
                                num_timesteps=256, num_evals=1, episode_length=16,
                                min_replay_size=64, pretrain_updates=300, pretrain_rounds=2,
@@ -401,11 +402,7 @@ def test_the_clone_term_keeps_sampling_the_pretrainings_demonstrations():
     the clone term samples them beside SAC's loss (reported as clone/demo_loss): an
     epoch of SAC leaves the clone near the guide, and a checkpoint holds the
     demonstrations (a resumed run clones them still)."""
-    env = PointMassEnv()
-
-    def steer(obs: jax.Array) -> jax.Array:
-        return jnp.clip(3.0 * obs[..., 2:4], -1.0, 1.0)
-
+    env, steer = PointMassEnv(), _steer
     cfg = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=64,
                               num_timesteps=512, num_evals=1, episode_length=16,
                               min_replay_size=64, grad_updates_per_step=4, bc_weight=1.0,
