@@ -428,9 +428,10 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
     def sgd_step(demos: tuple[jax.Array, jax.Array], carry: tuple[TrainingState, jax.Array],
                  batch: Transition):
         ts, key = carry
-        key, k_alpha, k_critic, k_actor, k_demo = jax.random.split(key, 5)
+        key, k_alpha, k_critic, k_actor = jax.random.split(key, 4)
         demo_batch = None
-        if clone_demos:
+        if clone_demos:  # a key of its own: every other run keeps its random stream
+            key, k_demo = jax.random.split(key)
             i = jax.random.randint(k_demo, (config.batch_size,), 0, demos[0].shape[0])
             demo_batch = (demos[0][i], demos[1][i])
         a_loss, log_alpha, alpha_state = alpha_update(
