@@ -422,3 +422,17 @@ def test_the_clone_term_keeps_sampling_the_pretrainings_demonstrations():
     from train.sac.checkpoint import _checkpoint_items
     items = _checkpoint_items(state, with_replay=False)
     np.testing.assert_array_equal(items["train"]["demos"][0], obs)
+
+
+def test_a_pretrained_run_records_its_clone_before_the_first_step(tmp_path):
+    """sac.train pretrains a fresh run before its step-0 evaluation, whose record
+    holds each round's loss and rollouts' success (metrics.jsonl, curves and all)."""
+    cfg = dataclasses.replace(sac.tiny_preset(), num_envs=8, batch_size=64,
+                              num_timesteps=256, num_evals=1, episode_length=16,
+                              min_replay_size=64, pretrain_updates=100, pretrain_rounds=2,
+                              pretrain_episodes=16)
+    result = sac.train(PointMassEnv(), cfg, tmp_path / "run", guide=lambda s: _steer(s.obs),
+                       verbose=False)
+    first = result.history[0]
+    assert first["step"] == 0 and len(first["pretrain/rollout_success"]) == 2
+    assert (tmp_path / "run" / "metrics.jsonl").read_text().count("pretrain/loss") == 1
