@@ -110,20 +110,23 @@ def clone_error(networks: sac_networks.SACNetworks, policy_params: Any,
     return jnp.sum((loc - _clone_target(demo)) ** 2, axis=-1), action_dist.mode(dist_params)
 
 
-def clone_spread_error(networks: sac_networks.SACNetworks, policy_params: Any,
-                       normalizer_params: Any, obs: jax.Array, demo: jax.Array,
-                       floor: float = 0.05) -> jax.Array:
-    """Squared log-ratio of the policy's spread to the batch's root-mean-square clone
-    error in each action (pre-squash, at least ``floor``; no gradient through the
-    error): fitted beside `clone_error`, a fresh clone's spread is as wide as it errs,
-    so SAC explores around it there and not at the untrained spread (~0.7). (A
-    likelihood term instead pulls the shared layers off the mean as the spread
-    shrinks: its gradient grows as one over the spread.)"""
+def pretrain_loss(networks: sac_networks.SACNetworks, policy_params: Any,
+                  normalizer_params: Any, obs: jax.Array, demo: jax.Array,
+                  spread_floor: float = 0.05) -> jax.Array:
+    """The offline clone's loss, from one forward pass: the batch mean of
+    `clone_error`, plus the squared log-ratio of the policy's spread to the batch's
+    root-mean-square clone error in each action (pre-squash, at least
+    ``spread_floor``; no gradient through the error). So a fresh clone's spread is as
+    wide as it errs, and SAC explores around it there and not at the untrained spread
+    (~0.7). (A likelihood term instead pulls the shared layers off the mean as the
+    spread shrinks: its gradient grows as one over the spread.)"""
     dist = networks.parametric_action_distribution.create_dist(
         networks.policy_network.apply(normalizer_params, policy_params, obs))
-    err = jax.lax.stop_gradient(dist.loc - _clone_target(demo))
-    rms = jnp.maximum(jnp.sqrt(jnp.mean(err**2, axis=0)), floor)
-    return jnp.mean((jnp.log(dist.scale) - jnp.log(rms)) ** 2)
+    err = dist.loc - _clone_target(demo)
+    rms = jnp.maximum(jnp.sqrt(jnp.mean(jax.lax.stop_gradient(err) ** 2, axis=0)),
+                      spread_floor)
+    spread = jnp.mean((jnp.log(dist.scale) - jnp.log(rms)) ** 2)
+    return jnp.mean(jnp.sum(err**2, axis=-1)) + spread
 
 
 def _clone_target(demo: jax.Array) -> jax.Array:

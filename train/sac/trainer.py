@@ -350,8 +350,7 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             normalizer=init_normalizer(obs_size), env_steps=zero, grad_steps=zero, epoch=zero,
         )
         env_state = shard_envs(wrapped_env(reward_params).reset(jax.random.split(k_env, E)))
-        n_demos = max(config.pretrain_rounds * config.pretrain_episodes * T, 1) if pretraining \
-            else 1
+        n_demos = config.pretrain_rounds * config.pretrain_episodes * T if pretraining else 1
         demos = (jnp.zeros((n_demos, obs_size), jnp.float32),
                  jnp.zeros((n_demos, act_size), jnp.float32))
         return RunState(training=training, env_state=env_state, replay=replay.init(), key=key,
@@ -373,8 +372,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             clone = make_policy((ts.normalizer, ts.policy_params), deterministic=True)
 
             def policy_step(c: Any, s: Any, k: jax.Array) -> tuple[Any, jax.Array]:
-                label = labeller(s)
-                mean = jnp.where(r == 0, label, clone(s.obs, k)[0])
+                # One of the two runs (r is the same for every env).
+                mean = jax.lax.cond(r == 0, lambda: labeller(s), lambda: clone(s.obs, k)[0])
                 noise = config.pretrain_noise * jax.random.normal(k, mean.shape)
                 return c, jnp.clip(mean + noise, -1.0, 1.0)
 
@@ -386,10 +385,6 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             obs = jnp.concatenate([s0.obs[None], recs["obs"][:-1]]).reshape(rows, obs_size)
             label = jnp.concatenate([labeller(s0)[None], recs["label"][:-1]])
             return obs, label.reshape(rows, act_size), jnp.mean(recs["success"][-1])
-
-        def clone_loss(params: PyTree, norm: Any, obs: jax.Array, label: jax.Array):
-            return (jnp.mean(sac_losses.clone_error(networks, params, norm, obs, label)[0])
-                    + sac_losses.clone_spread_error(networks, params, norm, obs, label))
 
         def one_round(carry: tuple, r: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
             ts, data_obs, data_label, key = carry
@@ -404,8 +399,8 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             def sgd(c: tuple, k: jax.Array) -> tuple[tuple, jax.Array]:
                 params, opt_state = c
                 i = jax.random.randint(k, (config.batch_size,), 0, (r + 1) * rows)
-                loss, grad = jax.value_and_grad(clone_loss)(params, norm, data_obs[i],
-                                                            data_label[i])
+                loss, grad = jax.value_and_grad(sac_losses.pretrain_loss, argnums=1)(
+                    networks, params, norm, data_obs[i], data_label[i])
                 updates, opt_state = policy_opt.update(grad, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), loss
 
@@ -416,10 +411,9 @@ def make_trainer(env: Any, config: SACConfig, devices: Any = None, *,
             return (ts, data_obs, data_label, key), {"loss": losses[-1],
                                                      "rollout_success": success}
 
-        data = (jnp.zeros((R * rows, obs_size), jnp.float32),
-                jnp.zeros((R * rows, act_size), jnp.float32))
+        # The rounds fill the demonstrations `init` sized (R * P * T rows), in order.
         key, k_pre = jax.random.split(state.key)
-        (ts, obs, label, _), per_round = jax.lax.scan(one_round, (ts, *data, k_pre),
+        (ts, obs, label, _), per_round = jax.lax.scan(one_round, (ts, *state.demos, k_pre),
                                                       jnp.arange(R))
         metrics = {f"pretrain/{k}": v for k, v in per_round.items()}
         return state.replace(training=ts, key=key, demos=(obs, label)), metrics
