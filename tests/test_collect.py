@@ -23,13 +23,13 @@ from train.videos import VideoConfig, plan_tasks, render_videos, side_by_side
 HORIZON, N, BATCH = 6, 5, 3
 
 
-FAKE_SAC = 0.5
+FAKE_SAC, FAKE_SAMPLE = 0.5, -0.2
 
 
 def fake_sac_policy(params, obs, rng, deterministic: bool):
-    """Stands in for train.sac's policy_fn (no checkpoint needed): a constant action."""
-    assert deterministic
-    return jp.full(6, jp.tanh(FAKE_SAC)) + 0.0 * obs[:6]
+    """Stands in for train.sac's policy_fn (no checkpoint needed): a constant action,
+    one for the mean and another for a sample."""
+    return jp.full(6, jp.tanh(FAKE_SAC if deterministic else FAKE_SAMPLE)) + 0.0 * obs[:6]
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def tiny() -> tuple[CollectConfig, object]:
     """One compiled rollout (with a SAC branch) shared by every test of the module."""
     cfg = CollectConfig(n_trajectories=N, batch_size=BATCH, seed=3, frac_random=0.4,
                         frac_scripted=0.4, frac_push=0.2, env=EnvConfig(episode_length=HORIZON))
-    return cfg, make_rollout(CupPlacementEnv(cfg.env), fake_sac_policy, sac_deterministic=True)
+    return cfg, make_rollout(CupPlacementEnv(cfg.env), fake_sac_policy, sac_deterministic=False)
 
 
 @pytest.fixture(scope="module")
@@ -133,13 +133,15 @@ def test_cli_refuses_bad_configs(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.slow
 def test_sac_source_uses_the_policy(tiny) -> None:
-    """The SAC branch: the policy's action plus the trajectory's own noise."""
+    """The SAC branches: "sac" the policy's sample, "sac_mean" its mean action, each
+    plus the trajectory's own noise, in one batch of one program."""
     _, rollout = tiny
     keys = jp.stack([jax.random.PRNGKey(i) for i in range(BATCH)])
-    src = jp.asarray([SOURCES.index("sac"), SOURCES.index("sac"), SOURCES.index("scripted")])
-    std = jp.asarray([0.0, 0.3, 0.0], jp.float32)
+    src = jp.asarray([SOURCES.index("sac"), SOURCES.index("sac_mean"),
+                      SOURCES.index("sac_mean")])
+    std = jp.asarray([0.0, 0.0, 0.3], jp.float32)
     out = rollout(keys, src, std, jp.zeros(BATCH, jp.float32), None)
     a = np.asarray(out["actions"])
-    np.testing.assert_allclose(a[0], np.tanh(FAKE_SAC), atol=1e-6)   # exactly the policy
-    assert np.abs(a[1] - np.tanh(FAKE_SAC)).max() > 0.01              # policy + noise
-    assert np.abs(a[2] - np.tanh(FAKE_SAC)).max() > 0.01              # scripted, not SAC
+    np.testing.assert_allclose(a[0], np.tanh(FAKE_SAMPLE), atol=1e-6)  # the sample
+    np.testing.assert_allclose(a[1], np.tanh(FAKE_SAC), atol=1e-6)     # the mean
+    assert np.abs(a[2] - np.tanh(FAKE_SAC)).max() > 0.01               # mean + noise

@@ -102,6 +102,8 @@ def test_config_refuses_what_the_loop_cannot_run():
         dataclasses.replace(oc.tiny(), query_every=150)
     with pytest.raises(ValueError, match="candidates"):
         dataclasses.replace(oc.tiny(), candidates=2)
+    with pytest.raises(ValueError, match="shares of the same query episodes"):
+        dataclasses.replace(oc.tiny(), query_guided=0.5, query_deterministic=0.75)
     assert oc.tiny().sac_config().num_evals == oc.tiny().num_epochs == 2
 
 
@@ -151,10 +153,10 @@ def online(tmp_path_factory):
     """One tiny run, budget 6 (rounds of 4 then 2), with a trace counter on the reward."""
     out = tmp_path_factory.mktemp("online") / "run"
     # Guided: SAC explores with the scripted guide and a quarter of each round's query
-    # episodes are the guide's (2 of 8).
+    # episodes are the guide's (2 of 8), another quarter the policy's mean action's.
     tiny = oc.tiny()
     cfg = dataclasses.replace(tiny, out=str(out), label_budget=6, selection="entropy",
-                              query_guided=0.25,
+                              query_guided=0.25, query_deterministic=0.25,
                               sac=dataclasses.replace(tiny.sac, guide_fraction=0.5))
     traces: list[int] = []
     at_log: list[tuple[str, int]] = []
@@ -184,12 +186,14 @@ def test_loop_runs_end_to_end_within_the_budget(online):
         assert len(load_label_dataset(d, mode=None).pairs) == r["pairs_asked"]
         lines = (d / "labels" / "sim.jsonl").read_text().splitlines()
         assert len(lines) == r["pairs_asked"]  # one simulated label per asked pair
-        # Each asked episode names its source: the guide's rows are the round's first 2.
+        # Each asked episode names its source: the guide's rows are the round's first
+        # 2, the policy's mean action's the next 2.
         manifest = json.loads((d / "manifest.json").read_text())
         rows = manifest["online"]["episode_rows"]
         assert manifest["policy_sources"] == [
-            "scripted" if row < 2 else "sac" for row in rows]
-        assert r["episodes_guided"] == 2
+            "scripted" if row < 2 else "sac_mean" if row < 4 else "sac" for row in rows]
+        assert r["episodes_guided"] == 2 and r["episodes_mean"] == 2
+        assert 0.0 <= r["episodes_success_mean"] <= 1.0
     summary = json.loads((res.out / "summary.json").read_text())
     assert summary["final_true_score"] == pytest.approx(res.summary["final_true_score"])
     assert 0.0 <= summary["final_eval"]["success_rate"] <= 1.0

@@ -45,7 +45,9 @@ from mjx_stretch.rollout import episode_success, scan_episodes
 from mjx_stretch.scripted import ScriptedController, grasp_point_action
 from train.dataset import TrajectoryDataset, make_dataset, save_dataset
 
-SOURCES = ("random", "scripted", "sac", "push")
+# A plan draws from the first four; "sac_mean" (the SAC policy's mean action) is for
+# callers that mix mean and sampled episodes of one policy in one batch (train.online).
+SOURCES = ("random", "scripted", "sac", "push", "sac_mean")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +126,7 @@ def make_plan(cfg: CollectConfig) -> Plan:
     rng = np.random.default_rng([cfg.seed, 0xC011])
     counts = source_counts(n, (cfg.frac_random, cfg.frac_scripted, cfg.frac_sac,
                                 cfg.frac_push))
-    source = rng.permutation(np.repeat(np.arange(len(SOURCES)), counts))
+    source = rng.permutation(np.repeat(np.arange(len(counts)), counts))
     ranges = {0: (cfg.random_noise, cfg.random_rho), 1: (cfg.scripted_noise, cfg.scripted_rho),
               2: (cfg.sac_noise, cfg.sac_rho), 3: (cfg.push_noise, cfg.push_rho)}
     u = rng.random((n, 2))
@@ -195,8 +197,10 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
                  sac_deterministic: bool = False) -> Callable[..., dict[str, jax.Array]]:
     """``rollout(keys [B,2], source [B], noise_std [B], noise_rho [B], sac_params)``.
 
-    Returns a dict of batched arrays in the dataset's layout (docs/DATA_FORMAT.md).
-    Jitted once; noise parameters and SAC parameters are data, not constants.
+    ``source`` indexes `SOURCES`: "sac" samples the SAC policy (its mean when
+    ``sac_deterministic``), "sac_mean" always takes its mean. Returns a dict of batched
+    arrays in the dataset's layout (docs/DATA_FORMAT.md). Jitted once; noise
+    parameters and SAC parameters are data, not constants.
     """
     scripted = ScriptedController(env)
     pusher = PushController(env)
@@ -214,6 +218,8 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
         if sac_policy is not None:
             a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
             base = jp.where(source == 2, a_sac, base)
+            a_mean = sac_policy(sac_params, state.obs, k_pol, True)
+            base = jp.where(source == 4, a_mean, base)
         return z, jp.clip(base + std * z, -1.0, 1.0)
 
     def record(nxt: Any, action: jax.Array) -> dict[str, jax.Array]:

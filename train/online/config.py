@@ -52,6 +52,10 @@ class OnlineConfig:
     # with carries it has not found yet (the guide ``sac.guide_fraction`` explores
     # with); 0: the policy's own episodes only, as in Christiano et al. and PEBBLE.
     query_guided: float = 0.0
+    # Share of each round's query episodes driven by the policy's mean action instead
+    # of its samples: a sampled policy may never finish the task its mean finishes, so
+    # the raters would only ever compare failures (the rest stay sampled, for variety).
+    query_deterministic: float = 0.0
     selection: str = "disagreement"  # uniform | disagreement | entropy (train.online.queries)
     labeller: str = "sim"  # sim: the simulated pool; people: the labelling page's store
     pool: str = "default"  # sim: default | bpref | oracle | train/pools/ stem | JSON file
@@ -76,6 +80,13 @@ class OnlineConfig:
             problems.append(f"--query_episodes must be >= 2, got {self.query_episodes}")
         if not 0.0 <= self.query_guided < 1.0:
             problems.append(f"--query_guided must be in [0, 1), got {self.query_guided}")
+        if not 0.0 <= self.query_deterministic <= 1.0:
+            problems.append(f"--query_deterministic must be in [0, 1], got "
+                            f"{self.query_deterministic}")
+        elif self.query_guided + self.query_deterministic > 1.0:
+            problems.append(f"--query_guided + --query_deterministic = "
+                            f"{self.query_guided + self.query_deterministic:g} > 1: they are "
+                            f"shares of the same query episodes")
         if self.decay < 0:
             problems.append(f"--decay must be >= 0, got {self.decay}")
         if self.candidates < self.pairs_per_round:

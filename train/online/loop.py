@@ -124,17 +124,25 @@ def _episode_seeds(seed: int, stream: int, n: int) -> np.ndarray:
     return np.random.SeedSequence([seed, 0x0711, stream]).generate_state(n)
 
 
+def episode_sources(n: int, guided: int = 0, mean: int = 0) -> list[str]:
+    """Who drives each of ``n`` query episodes (`train.collect.SOURCES` names): the
+    first ``guided`` the scripted controller, the next ``mean`` the SAC policy's mean
+    action, the rest its samples."""
+    return ["scripted" if i < guided else "sac_mean" if i < guided + mean else "sac"
+            for i in range(n)]
+
+
 def rollout_episodes(rollout: Callable[..., dict[str, jax.Array]], seeds: np.ndarray,
-                     sac_params: Any, guided: int = 0, guide_noise: float = 0.0
-                     ) -> dict[str, np.ndarray]:
-    """Episodes in dataset layout, one per seed (`train.collect.make_rollout`'s program):
-    the first ``guided`` by the scripted controller with ``guide_noise`` white noise, the
-    rest by the SAC policy's own stochastic actions (no added noise)."""
+                     sac_params: Any, guided: int = 0, guide_noise: float = 0.0,
+                     mean: int = 0) -> dict[str, np.ndarray]:
+    """Episodes in dataset layout, one per seed (`train.collect.make_rollout`'s program),
+    driven as `episode_sources` says: the scripted controller's with ``guide_noise``
+    white noise, the SAC policy's with none."""
     n = len(seeds)
     keys = jp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    by_guide = np.arange(n) < guided
-    src = jp.asarray(np.where(by_guide, collect.SOURCES.index("scripted"),
-                              collect.SOURCES.index("sac")), jp.int32)
+    names = episode_sources(n, guided, mean)
+    by_guide = np.asarray([s == "scripted" for s in names])
+    src = jp.asarray([collect.SOURCES.index(s) for s in names], jp.int32)
     std = jp.asarray(np.where(by_guide, guide_noise, 0.0), jp.float32)
     out = rollout(keys, src, std, jp.zeros((n,), jp.float32), sac_params)
     return {k: np.asarray(v, np.float32) for k, v in out.items() if k not in _STALE_ARRAYS}
@@ -262,6 +270,9 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
     rng = np.random.default_rng([cfg.seed, 0x9E11])
     # At least one episode of the policy's own, so each round still reports it.
     n_guided = min(int(round(cfg.query_guided * cfg.query_episodes)), cfg.query_episodes - 1)
+    n_mean = min(int(round(cfg.query_deterministic * cfg.query_episodes)),
+                 cfg.query_episodes - n_guided)
+    sources = episode_sources(cfg.query_episodes, n_guided, n_mean)
 
     def query_round(k: int) -> None:
         nonlocal params, state, last_fit
@@ -270,7 +281,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
                                  cfg.label_budget - data.pairs_asked)
         seeds = _episode_seeds(cfg.seed, k, cfg.query_episodes)
         eps = rollout_episodes(query_rollout, seeds, policy_params(state), n_guided,
-                               sac_cfg.guide_noise)
+                               sac_cfg.guide_noise, n_mean)
         t_roll = time.perf_counter() - t0
         cand = q.candidate_pairs(cfg.query_episodes, cfg.candidates, rng)
         member = np.asarray(logits_fn(params.mlp, params.norm, _reward_arrays(eps)))
@@ -285,7 +296,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         round_dir = out / "queries" / f"round_{k:03d}"
         ds = make_dataset(arrays, {
             "name": round_dir.name, "seeds": [int(seeds[r]) for r in rows],
-            "policy_sources": ["scripted" if r < n_guided else "sac" for r in rows],
+            "policy_sources": [sources[r] for r in rows],
             "env_config": to_dict(cfg.env),
             "online": {"round": k, "env_step": step, "selection": cfg.selection,
                        "episode_rows": rows}})
@@ -330,6 +341,9 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
                **q.summary(score, chosen), "refit": fit_note,
                "episodes_true_score": float(truth.mean()),
                "episodes_success": float(own_success.mean()), "episodes_guided": n_guided,
+               "episodes_mean": n_mean,
+               "episodes_success_mean": (float(own_success[:n_mean].mean()) if n_mean
+                                         else None),
                "time/rollout_s": t_roll, "time/label_s": t_label, "time/refit_s": t_fit,
                "time/relabel_s": time.perf_counter() - t3,
                "time/round_s": time.perf_counter() - t0}
