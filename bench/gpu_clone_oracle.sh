@@ -9,4 +9,4 @@ timeout ${CLONE_S:-150} python -m bench.clone_precision --hidden_sizes=256,256,2
   --layer_norm=true --episodes=1024 --noise=0 --rounds=1,3 --updates=32000 \
   --batch_size=1024 --eval_episodes=512 --out=$OUT/clone_gpu.json 2>&1 | grep -v -i warp \
   | tee $OUT/clone_gpu.log
-bash bench/gpu_paper.sh
+SITE_READY=1 bash bench/gpu_paper.sh

@@ -12,7 +12,9 @@
 #   mkdir -p R && for f in .paper_state/*.tgz; do tar xzf $f -C R; done
 #   python -m study.paper --preset=gpu --run_root=R --render_only=true
 set -u
-pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 | grep -v WARN | head -3
+# A wrapper that installed them already (bench/gpu_clone_oracle.sh) sets SITE_READY.
+[ -n "${SITE_READY:-}" ] || pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 \
+  | grep -v WARN | head -3
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=${MUJOCO_GL:-disable}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 mkdir -p /tmp/runs
