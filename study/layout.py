@@ -58,7 +58,8 @@ EVAL_FILE = "eval.json"  # a baseline run's final evaluation
 # budget run of the family is made like).
 BUDGET_FAMILIES: dict[str, tuple[str, ...]] = {
     "rlhf": ("rlhf_small", "rlhf_large"), "ours": ("ours",),
-    "online_uniform": ("online_uniform",), "online_disagreement": ("online_disagreement",)}
+    "online_uniform": ("online_uniform",), "online_disagreement": ("online_disagreement",),
+    "online_clone": ("online_clone",)}
 _BUDGET_RUN = re.compile(rf"^({'|'.join(BUDGET_FAMILIES)})_p([1-9][0-9]*)$")
 
 

@@ -56,9 +56,12 @@ from train.online.loop import SUMMARY_FILE as ONLINE_SUMMARY
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
 # so does the oracle's fine-tuning.
 TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_small",
-               "online_uniform", "online_disagreement")
+               "online_uniform", "online_disagreement", "online_clone")
 # Online preference learning (train.online) by query rule, at the large label budget.
-ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement"}
+# online_clone starts from an offline clone of the scripted controller and keeps its
+# demonstrations (PaperConfig.online_clone).
+ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement",
+          "online_clone": "disagreement"}
 # How each policy is made: (pairs field of PaperConfig or None, study.rlhf variant,
 # fine-tunes the baseline).
 RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
@@ -77,7 +80,7 @@ class PaperConfig:
     # ``<family>_p<n>`` names a run at another label budget (see `recipe_of`); those
     # train after the rest.
     policies: str = ("baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small,online_uniform,"
-                     "online_disagreement")
+                     "online_disagreement,online_clone")
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -114,6 +117,10 @@ class PaperConfig:
     # The online runs' config (train.online); each run sets its out, selection, the
     # study's env and the label budget (large_pairs pairs, as rlhf_large and ours).
     online: OnlineConfig = dataclasses.field(default_factory=online_presets["cpu"])
+    # The online run from the clone (`from_clone`): the same fields, its own sizes.
+    online_clone: OnlineConfig = dataclasses.field(
+        default_factory=lambda: from_clone(online_presets["cpu"](), pretrain_updates=2_000,
+                                           pretrain_episodes=32))
 
     def __post_init__(self) -> None:
         if max(self.trials, self.rated_episodes) > self.eval_episodes:
@@ -167,7 +174,8 @@ class PaperConfig:
         """The config of online run ``name`` (a key of `ONLINE` or a budget run of one)
         under ``root``."""
         base, pairs = recipe_of(name)
-        return dataclasses.replace(self.online, out=str(root / name),
+        src = self.online_clone if base == "online_clone" else self.online
+        return dataclasses.replace(src, out=str(root / name),
                                    selection=ONLINE[base], env=self.env,
                                    label_budget=pairs or self.large_pairs)
 
@@ -184,6 +192,21 @@ class PaperConfig:
         return {f"{self.pool_variant}_pool_{pool_name(p)}": p for p in self.pool_list}
 
 
+def from_clone(online: OnlineConfig, pretrain_updates: int, pretrain_episodes: int,
+               bc_only_until: int = 0, query_deterministic: float = 0.25) -> OnlineConfig:
+    """``online`` started from an offline clone of the noise-free scripted controller
+    (3 rounds, DAgger after the first) whose demonstrations its clone term keeps
+    sampling, unfiltered, beside SAC's loss; a quarter of each round's query episodes
+    are the guide's and another quarter the policy's mean action's, so the raters
+    compare finished carries (BENCHMARKS.md, "The clone before RL")."""
+    sac_cfg = dataclasses.replace(
+        online.sac, guide_noise=0.0, bc_weight=1.0, bc_q_filter=False, bc_relabel=True,
+        bc_only_until=bc_only_until, pretrain_updates=pretrain_updates, pretrain_rounds=3,
+        pretrain_episodes=pretrain_episodes, pretrain_noise=0.0, init_alpha=0.1)
+    return dataclasses.replace(online, sac=sac_cfg, query_guided=0.25,
+                               query_deterministic=query_deterministic)
+
+
 def cpu_config() -> PaperConfig:
     """The whole study at toy sizes within minutes on two CPU cores: every stage runs
     and is reported, the numbers mean little. The physics is most of the cost there
@@ -192,6 +215,8 @@ def cpu_config() -> PaperConfig:
     tiny = dataclasses.replace(sac.cpu_preset(), num_timesteps=4_096, num_evals=2,
                                eval_episodes=8, min_replay_size=512)
     one_epoch = dataclasses.replace(tiny, num_timesteps=2_048, num_evals=1)
+    online = dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=2_048,
+                                 pairs_per_round=16, query_episodes=16, final_episodes=16)
     return PaperConfig(
         env=EnvConfig(episode_length=80), small_pairs=10, large_pairs=30,
         eval_episodes=32, rated_episodes=12, trials=20, video_episodes=1,
@@ -202,9 +227,8 @@ def cpu_config() -> PaperConfig:
         # The RLHF runs one epoch each: the study's stages, not their learning curves.
         rlhf_sac=one_epoch, finetune_sac=one_epoch, oracle_sac=one_epoch, ours_rounds=1,
         # Two rounds of 16 pairs (the budget, large_pairs, cuts the second).
-        online=dataclasses.replace(online_presets["cpu"](), sac=tiny, query_every=2_048,
-                                   pairs_per_round=16, query_episodes=16,
-                                   final_episodes=16),
+        online=online,
+        online_clone=from_clone(online, pretrain_updates=1_000, pretrain_episodes=16),
         # Re-runs against other pools are two more RLHF runs: the GPU preset's; the
         # pipeline test covers one at toy size.
         pools="",
@@ -217,6 +241,7 @@ def gpu_config() -> PaperConfig:
     # One checkpoint a run (the latest), so a run directory travels in a few MB.
     base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1,
                                keep_checkpoints=1)
+    online = online_presets["gpu"]()
     return PaperConfig(
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),
         rlhf_sac=dataclasses.replace(base, num_timesteps=1_500_000, num_evals=3),
@@ -240,7 +265,14 @@ def gpu_config() -> PaperConfig:
                                        pretrain_episodes=1024, pretrain_noise=0.0,
                                        init_alpha=0.1),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
-        online=online_presets["gpu"](),
+        online=online,
+        # 1000 preferences in 10 rounds of 50 pairs from the clone; the clone alone
+        # places the cup (BENCHMARKS.md, "The clone before RL"), so it trains half as
+        # long as the other online runs.
+        online_clone=from_clone(
+            dataclasses.replace(online, sac=dataclasses.replace(online.sac,
+                                                                num_timesteps=2_048_000)),
+            pretrain_updates=24_000, pretrain_episodes=1024, bc_only_until=204_800),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
         policies=PaperConfig.policies + "," + ",".join(
             [f"{f}_p{n}" for n in (50, 150) for f in layout.BUDGET_FAMILIES

@@ -36,13 +36,16 @@ POLICY_LABELS = {
     "oracle_ft": "Oracle as fine-tuning of the baseline (diagnostic upper bound)",
     "online_uniform": "Online RLHF, pairs of the policy's own episodes chosen uniformly",
     "online_disagreement": "Online RLHF, pairs chosen by the ensemble's disagreement",
+    "online_clone": "Online RLHF from an offline clone of the scripted controller, its "
+                    "demonstrations kept (disagreement pairs)",
 }
 
 
 # Each budget family's label (`study.layout.BUDGET_FAMILIES`).
 FAMILY_LABELS = {"rlhf": "RLHF (paper's method)", "ours": POLICY_LABELS["ours"],
                  "online_uniform": POLICY_LABELS["online_uniform"],
-                 "online_disagreement": POLICY_LABELS["online_disagreement"]}
+                 "online_disagreement": POLICY_LABELS["online_disagreement"],
+                 "online_clone": POLICY_LABELS["online_clone"]}
 
 
 def policy_label(name: str) -> str:

@@ -308,6 +308,29 @@ def test_paper_config_errors_name_the_problem(tmp_path):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours"])
 
 
+@pytest.mark.parametrize("preset", ["cpu", "gpu"])
+def test_online_clone_runs_online_from_the_clone(preset, tmp_path):
+    """The study's online_clone (and its budget runs) is the online config started
+    from the scripted controller's clone, demonstrations kept, mean-action queries;
+    the other online runs are not."""
+    cfg = paper.PRESETS[preset]()
+    assert "online_clone" in cfg.policy_list
+    for name, pairs in (("online_clone", cfg.large_pairs), ("online_clone_p7", 7)):
+        o = cfg.online_config(name, tmp_path)
+        assert o.out == str(tmp_path / name) and o.label_budget == pairs
+        assert o.selection == "disagreement" and o.env == cfg.env
+        s = o.sac
+        assert s.pretrain_updates > 0 and s.pretrain_rounds == 3 and s.pretrain_noise == 0
+        assert s.bc_weight == 1 and not s.bc_q_filter and s.bc_relabel
+        assert o.query_guided == 0.25 and o.query_deterministic == 0.25
+    plain = cfg.online_config("online_disagreement", tmp_path)
+    assert plain.sac.pretrain_updates == 0 and plain.query_deterministic == 0
+    assert tables.policy_label("online_clone_p150").endswith("300 preferences")
+    assert tables.table_iii_order({"online_clone_p50": {"labels_used": 50}, "baseline": {},
+                                   "online_clone": {"labels_used": 500}}) == [
+        "baseline", "online_clone_p50", "online_clone"]
+
+
 def test_rlhf_config_errors_name_the_problem():
     with pytest.raises(cli.ConfigError, match="baseline_run"):
         rlhf.RLHFConfig(variant="finetune")
