@@ -79,8 +79,10 @@ class PaperConfig:
     # limit per command) that share one run root: a later call keeps what exists.
     # ``<family>_p<n>`` names a run at another label budget (see `recipe_of`); those
     # train after the rest.
+    # online_clone is the GPU preset's (its offline clone costs CPU minutes of
+    # compilation and pretraining): add it here to train it elsewhere.
     policies: str = ("baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small,online_uniform,"
-                     "online_disagreement,online_clone")
+                     "online_disagreement")
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -274,7 +276,7 @@ def gpu_config() -> PaperConfig:
                                                                 num_timesteps=2_048_000)),
             pretrain_updates=24_000, pretrain_episodes=1024, bc_only_until=204_800),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
-        policies=PaperConfig.policies + "," + ",".join(
+        policies=PaperConfig.policies + ",online_clone," + ",".join(
             [f"{f}_p{n}" for n in (50, 150) for f in layout.BUDGET_FAMILIES
              if (f, n) != ("rlhf", 50)]),
     )

@@ -216,7 +216,10 @@ def test_online_runs_are_assessed_at_the_large_budget(study):
     root, results = study
     md = (root / "report.md").read_text()
     t3 = {r["variant"]: r for r in _md_table(md, "Table III") if r["rated by"] == "default"}
-    for name, rule in paper.ONLINE.items():
+    # online_clone (from the scripted controller's clone) is the GPU preset's alone.
+    trained = {n: rule for n, rule in paper.ONLINE.items() if n != "online_clone"}
+    assert set(trained) == {"online_uniform", "online_disagreement"} <= set(results)
+    for name, rule in trained.items():
         summary = json.loads((root / name / "summary.json").read_text())
         assert summary["selection"] == rule and summary["pairs_asked"] == 10
         assert results[name]["labels_used"] == 10
@@ -225,7 +228,7 @@ def test_online_runs_are_assessed_at_the_large_budget(study):
         assert t3[tables.policy_label(name)]["labels used"] == "10"
     # One call's online runs share their programs: the second compiles nothing.
     compiled = [json.loads((root / name / "summary.json").read_text())["programs_compiled"]
-                for name in paper.ONLINE]
+                for name in trained]
     assert compiled == [4, 0]
 
 
@@ -314,7 +317,7 @@ def test_online_clone_runs_online_from_the_clone(preset, tmp_path):
     from the scripted controller's clone, demonstrations kept, mean-action queries;
     the other online runs are not."""
     cfg = paper.PRESETS[preset]()
-    assert "online_clone" in cfg.policy_list
+    assert ("online_clone" in cfg.policy_list) == (preset == "gpu")
     for name, pairs in (("online_clone", cfg.large_pairs), ("online_clone_p7", 7)):
         o = cfg.online_config(name, tmp_path)
         assert o.out == str(tmp_path / name) and o.label_budget == pairs
