@@ -218,7 +218,8 @@ def make_rollout(env: CupPlacementEnv, sac_policy: PolicyFn | None = None,
         if sac_policy is not None:
             a_sac = sac_policy(sac_params, state.obs, k_pol, sac_deterministic)
             base = jp.where(source == 2, a_sac, base)
-            a_mean = sac_policy(sac_params, state.obs, k_pol, True)
+            a_mean = (a_sac if sac_deterministic
+                      else sac_policy(sac_params, state.obs, k_pol, True))
             base = jp.where(source == 4, a_mean, base)
         return z, jp.clip(base + std * z, -1.0, 1.0)
 
