@@ -117,23 +117,28 @@ def test_tilted_release_as_the_reference(env, tilt, rights_itself):
 @pytest.mark.parametrize("height", [0.05, 0.065])
 def test_push_slides_the_cup_as_c_does(env, height):
     """The closed gripper pushes the cup low (its grasp point reaches down to 4.5 cm)
-    and at mid-height: it slides, barely tilts, and MJX follows the C engine for the
-    second after touch (median within 10 mm: a cup that glances off the narrow closed
-    gripper picks a side chaotically)."""
+    and at mid-height: it slides, barely tilts, and MJX follows the C engine after
+    touch. A cup glancing off the narrow closed gripper picks its side chaotically (a
+    different CPU's float rounding flips it), so the bounds are chaos-proof: every
+    seed within 8 mm for the 0.3 s after touch, and over the second the median seed
+    within 6 mm along the push."""
     starts = F.push_starts(env, _keys(4), height)
     acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (B, T, 1))
     run = F.rollout(env, starts, acts)
     tilt = np.degrees(np.arccos(np.clip(F.cup_up(env, run.qpos)[..., 2], -1, 1)))
     assert (tilt.max(1) < 15).all(), tilt.max(1)
-    slid = np.linalg.norm(F.cup_pos(env, run.qpos)[:, -1, :2] - F.cup_pos(env, run.qpos)[:, 0, :2],
-                          axis=-1)
-    assert (slid > 0.2).all()
-    qc = F.replay_in_c(env, run)
+    p = F.cup_pos(env, run.qpos)
+    slid = p[:, -1, :2] - p[:, 0, :2]
+    assert (np.linalg.norm(slid, axis=-1) > 0.2).all()
+    along = slid / np.linalg.norm(slid, axis=-1, keepdims=True)
+    pc = F.cup_pos(env, F.replay_in_c(env, run))
     t0 = F.first_touch(env, run.qpos)
     assert (t0 >= 0).all()
-    dev = [np.abs(F.cup_pos(env, run.qpos)[b, t0[b]:t0[b] + 11]
-                  - F.cup_pos(env, qc)[b, t0[b]:t0[b] + 11]).max() for b in range(B)]
-    assert np.median(dev) < 0.010, dev
+    early = [np.abs(p[b, t0[b]:t0[b] + 4] - pc[b, t0[b]:t0[b] + 4]).max() for b in range(B)]
+    assert max(early) < 0.008, early
+    second = [np.abs((p[b, t0[b]:t0[b] + 11, :2] - pc[b, t0[b]:t0[b] + 11, :2]) @ along[b]).max()
+              for b in range(B)]
+    assert np.median(second) < 0.006, second
 
 
 def test_a_physics_variant_applies_every_named_change_and_unknown_ones_are_refused():
