@@ -49,7 +49,7 @@ from study.report import render_media, versions, write_report
 from train import run_dir as rd
 from train import sac
 from train.online import PRESETS as online_presets
-from train.online import OnlineConfig
+from train.online import OnlineConfig, from_clone
 from train.online.loop import SUMMARY_FILE as ONLINE_SUMMARY
 
 # The 100-preference run goes last: it matters least, so a run cut short by a time
@@ -194,21 +194,6 @@ class PaperConfig:
         return {f"{self.pool_variant}_pool_{pool_name(p)}": p for p in self.pool_list}
 
 
-def from_clone(online: OnlineConfig, pretrain_updates: int, pretrain_episodes: int,
-               bc_only_until: int = 0, query_deterministic: float = 0.25) -> OnlineConfig:
-    """``online`` started from an offline clone of the noise-free scripted controller
-    (3 rounds, DAgger after the first) whose demonstrations its clone term keeps
-    sampling, unfiltered, beside SAC's loss; a quarter of each round's query episodes
-    are the guide's and another quarter the policy's mean action's, so the raters
-    compare finished carries (BENCHMARKS.md, "The clone before RL")."""
-    sac_cfg = dataclasses.replace(
-        online.sac, guide_noise=0.0, bc_weight=1.0, bc_q_filter=False, bc_relabel=True,
-        bc_only_until=bc_only_until, pretrain_updates=pretrain_updates, pretrain_rounds=3,
-        pretrain_episodes=pretrain_episodes, pretrain_noise=0.0, init_alpha=0.1)
-    return dataclasses.replace(online, sac=sac_cfg, query_guided=0.25,
-                               query_deterministic=query_deterministic)
-
-
 def cpu_config() -> PaperConfig:
     """The whole study at toy sizes within minutes on two CPU cores: every stage runs
     and is reported, the numbers mean little. The physics is most of the cost there
@@ -271,10 +256,7 @@ def gpu_config() -> PaperConfig:
         # 1000 preferences in 10 rounds of 50 pairs from the clone; the clone alone
         # places the cup (BENCHMARKS.md, "The clone before RL"), so it trains half as
         # long as the other online runs.
-        online_clone=from_clone(
-            dataclasses.replace(online, sac=dataclasses.replace(online.sac,
-                                                                num_timesteps=2_048_000)),
-            pretrain_updates=24_000, pretrain_episodes=1024, bc_only_until=204_800),
+        online_clone=online_presets["gpu_clone"](),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
         policies=PaperConfig.policies + ",online_clone," + ",".join(
             [f"{f}_p{n}" for n in (50, 150) for f in layout.BUDGET_FAMILIES

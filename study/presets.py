@@ -19,6 +19,7 @@ from typing import Any
 from common import io
 from study import baseline, paper, rlhf
 from train import collect, label_sim, sac, videos
+from train import online as online_train
 from train import reward as reward_train
 
 PRESETS: dict[str, Mapping[str, Callable[[], Any]]] = {
@@ -27,6 +28,7 @@ PRESETS: dict[str, Mapping[str, Callable[[], Any]]] = {
     "train.label_sim": label_sim.PRESETS,
     "train.reward": reward_train.PRESETS,
     "train.videos": videos.PRESETS,
+    "train.online": online_train.PRESETS,
     "study.baseline": baseline.PRESETS,
     "study.rlhf": rlhf.PRESETS,
     "study.paper": paper.PRESETS,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from study import baseline, presets, rlhf
+from study import baseline, paper, presets, rlhf
 from train import collect, label_sim, sac
+from train import online as online_train
 from train import reward as reward_train
 
 
@@ -22,6 +23,10 @@ def test_the_study_composes_its_stages_presets():
         assert r.collect == collect.PRESETS[name]()
         assert r.label == label_sim.PRESETS[name]()
         assert r.reward == reward_train.PRESETS[name]()
+    # The GPU study's online runs are train.online's presets, the clone's included.
+    g = paper.gpu_config()
+    assert g.online == online_train.PRESETS["gpu"]()
+    assert g.online_clone == online_train.PRESETS["gpu_clone"]()
 
 
 def test_the_table_shows_what_each_preset_sets():

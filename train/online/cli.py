@@ -1,4 +1,5 @@
-"""The command line, ``python -m train.online [--preset=tiny|cpu|gpu] [--field=value ...]``."""
+"""The command line, ``python -m train.online [--preset=NAME] [--field=value ...]``
+(NAME: tiny, cpu, gpu or gpu_clone)."""
 
 from __future__ import annotations
 

@@ -147,4 +147,30 @@ def gpu() -> OnlineConfig:
         query_episodes=256, final_episodes=512)
 
 
-PRESETS: dict[str, Callable[[], OnlineConfig]] = {"tiny": tiny, "cpu": cpu, "gpu": gpu}
+def from_clone(online: OnlineConfig, pretrain_updates: int, pretrain_episodes: int,
+               bc_only_until: int = 0, query_deterministic: float = 0.25) -> OnlineConfig:
+    """``online`` started from an offline clone of the noise-free scripted controller
+    (3 rounds, DAgger after the first) whose demonstrations its clone term keeps
+    sampling, unfiltered, beside SAC's loss; a quarter of each round's query episodes
+    are the guide's and another quarter the policy's mean action's, so the raters
+    compare finished carries (BENCHMARKS.md, "The clone before RL")."""
+    sac_cfg = dataclasses.replace(
+        online.sac, guide_noise=0.0, bc_weight=1.0, bc_q_filter=False, bc_relabel=True,
+        bc_only_until=bc_only_until, pretrain_updates=pretrain_updates, pretrain_rounds=3,
+        pretrain_episodes=pretrain_episodes, pretrain_noise=0.0, init_alpha=0.1)
+    return dataclasses.replace(online, sac=sac_cfg, query_guided=0.25,
+                               query_deterministic=query_deterministic)
+
+
+def gpu_clone() -> OnlineConfig:
+    """`gpu` from the clone (3 x 24k updates on 1024 episodes a round, clone-only for
+    the first round): the clone alone already places the cup, so it trains half as long
+    (2M steps), 1000 pairs in its first 10 rounds."""
+    g = gpu()
+    return from_clone(dataclasses.replace(g, sac=dataclasses.replace(g.sac,
+                                                                     num_timesteps=2_048_000)),
+                      pretrain_updates=24_000, pretrain_episodes=1024, bc_only_until=204_800)
+
+
+PRESETS: dict[str, Callable[[], OnlineConfig]] = {"tiny": tiny, "cpu": cpu, "gpu": gpu,
+                                                  "gpu_clone": gpu_clone}
