@@ -12,8 +12,9 @@
 4. the diagnostic upper bound (B-Pref's oracle): SAC on the raters' hidden score
    itself, from scratch (``oracle``) and as fine-tuning of the baseline
    (``oracle_ft``); every SAC run watches that score as ``gold`` for overoptimisation;
-   ``--pools=reweighted,bpref`` re-runs ``--pool_variant`` (labels, reward model, SAC)
-   against other simulated pools, rated by them;
+   ``--pools=reweighted,bpref`` re-runs ``--pool_variant`` (labels, reward model, SAC;
+   an online variant asks its pairs of that pool) against other simulated pools, rated
+   by them;
 5. Table III's label budgets: ``<family>_p<n>`` in ``--policies`` trains that family
    (``rlhf``, ``ours``, ``online_uniform``, ``online_disagreement``) at n pairs, so
    every variant can be compared at equal budgets (the GPU preset: 50, 150, 500);
@@ -151,9 +152,9 @@ class PaperConfig:
             if same != p:
                 raise cli.ConfigError(f"--policies: {p} is {same} (its label budget); "
                                       "name that instead")
-        if self.pool_variant not in RECIPES:
-            raise cli.ConfigError(f"--pool_variant must be one of {tuple(RECIPES)}, got "
-                                  f"{self.pool_variant!r}")
+        if self.pool_variant not in (*RECIPES, *ONLINE):
+            raise cli.ConfigError(f"--pool_variant must be one of "
+                                  f"{(*RECIPES, *ONLINE)}, got {self.pool_variant!r}")
         online = [p for p in self.policy_list if recipe_of(p)[0] in ONLINE]
         if online:
             self.online_config(online[0], Path("."))  # its errors, before training
@@ -173,13 +174,15 @@ class PaperConfig:
         return tuple(p.strip() for p in self.pools.split(",") if p.strip())
 
     def online_config(self, name: str, root: Path) -> OnlineConfig:
-        """The config of online run ``name`` (a key of `ONLINE` or a budget run of one)
-        under ``root``."""
-        base, pairs = recipe_of(name)
+        """The config of online run ``name`` (a key of `ONLINE`, a budget run of one, or
+        a re-run of an online pool_variant against another pool) under ``root``."""
+        pool = self.pool_runs().get(name)
+        base, pairs = (self.pool_variant, None) if pool else recipe_of(name)
         src = self.online_clone if base == "online_clone" else self.online
         return dataclasses.replace(src, out=str(root / name),
                                    selection=ONLINE[base], env=self.env,
-                                   label_budget=pairs or self.large_pairs)
+                                   label_budget=pairs or self.large_pairs,
+                                   pool=pool or src.pool)
 
     def budget_runs(self) -> tuple[str, ...]:
         """The budget runs of ``policies``, by family then budget."""
@@ -252,10 +255,12 @@ def gpu_config() -> PaperConfig:
                                        pretrain_episodes=1024, pretrain_noise=0.0,
                                        init_alpha=0.1),
         collect_batch=100, ours_rounds=1, rated_episodes=200, pools="reweighted,bpref",
+        # The pools re-run the variant rated highest so far (BENCHMARKS.md, "The clone
+        # before RL"): is it tuned to one rater?
+        pool_variant="online_clone",
         online=online,
         # 1000 preferences in 10 rounds of 50 pairs from the clone; the clone alone
-        # places the cup (BENCHMARKS.md, "The clone before RL"), so it trains half as
-        # long as the other online runs.
+        # places the cup, so it trains half as long as the other online runs.
         online_clone=online_presets["gpu_clone"](),
         # Table III at 100, 300 and 1000 preferences (50, 150 and 500 pairs).
         policies=PaperConfig.policies + ",online_clone," + ",".join(

@@ -107,6 +107,18 @@ def test_config_refuses_what_the_loop_cannot_run():
     assert oc.tiny().sac_config().num_evals == oc.tiny().num_epochs == 2
 
 
+def test_a_pool_with_its_own_weights_is_the_runs_hidden_score():
+    """A re-run against another pool labels, and is judged, by that pool's score."""
+    from train.raters import ScoreConfig
+
+    assert ol.hidden_score(oc.tiny()) == ScoreConfig()
+    reweighted = ol.hidden_score(dataclasses.replace(oc.tiny(), pool="reweighted"))
+    default = ScoreConfig()
+    assert reweighted.w_jerk == 2 * default.w_jerk
+    assert reweighted.w_progress == default.w_progress / 2
+    assert ol.hidden_score(dataclasses.replace(oc.tiny(), pool="bpref")) == default
+
+
 def test_cli_bad_option_is_one_line_and_exit_2():
     r = subprocess.run([sys.executable, "-m", "train.online", "--preset=tiny",
                         "--selection=bogus"], cwd=REPO, capture_output=True, text=True,

@@ -10,6 +10,7 @@ second trains only what the first left out, and writes the report of the whole.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -326,6 +327,17 @@ def test_online_clone_runs_online_from_the_clone(preset, tmp_path):
         assert s.pretrain_updates > 0 and s.pretrain_rounds == 3 and s.pretrain_noise == 0
         assert s.bc_weight == 1 and not s.bc_q_filter and s.bc_relabel
         assert o.query_guided == 0.25 and o.query_deterministic == 0.25
+    # Its re-runs against other pools (the GPU preset's pool_variant) ask that pool.
+    pooled = dataclasses.replace(cfg, pools="reweighted,bpref", pool_variant="online_clone")
+    assert set(pooled.pool_runs()) == {"online_clone_pool_reweighted", "online_clone_pool_bpref"}
+    for name, pool in pooled.pool_runs().items():
+        o = pooled.online_config(name, tmp_path)
+        assert o.pool == pool and o.out == str(tmp_path / name)
+        assert o.selection == "disagreement" and o.label_budget == cfg.large_pairs
+        assert o.sac == pooled.online_config("online_clone", tmp_path).sac
+    assert cfg.online_config("online_clone", tmp_path).pool == "default"
+    assert (paper.gpu_config().pool_variant, paper.gpu_config().pools) == (
+        "online_clone", "reweighted,bpref")
     plain = cfg.online_config("online_disagreement", tmp_path)
     assert plain.sac.pretrain_updates == 0 and plain.query_deterministic == 0
     assert tables.policy_label("online_clone_p150").endswith("300 preferences")

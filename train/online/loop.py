@@ -148,14 +148,21 @@ def rollout_episodes(rollout: Callable[..., dict[str, jax.Array]], seeds: np.nda
     return {k: np.asarray(v, np.float32) for k, v in out.items() if k not in _STALE_ARRAYS}
 
 
+def hidden_score(cfg: OnlineConfig) -> ScoreConfig:
+    """The score the run's simulated pool judges by: a pool that carries its own weights
+    (train/pools/*.json) by them, else the default. The run's "true score" and its
+    reward's agreement are measured against it, so a re-run against another pool is
+    judged by that pool."""
+    return resolve_pool(cfg.pool, cfg.env.control_dt)[1] or ScoreConfig()
+
+
 def ask_simulated(round_dir: Path, ds_arrays: Mapping[str, np.ndarray], ids: Sequence[str],
                   pairs: Sequence[Pair], cfg: OnlineConfig, round_index: int
                   ) -> list[PreferenceLabel]:
     """Label a round's pairs with the simulated pool; written to ``<round>/labels/`` and
     read back from there, the path people's labels take too."""
-    pool, score = resolve_pool(cfg.pool, cfg.env.control_dt)
-    # A pool that carries its own weights judges by them (train/pools/*.json).
-    scores = score_arrays(ds_arrays, ids, score or ScoreConfig(), cfg.env.control_dt)
+    pool, _ = resolve_pool(cfg.pool, cfg.env.control_dt)
+    scores = score_arrays(ds_arrays, ids, hidden_score(cfg), cfg.env.control_dt)
     labels = label_pairs(scores, pairs, pool, seed=cfg.seed * 100_003 + round_index)
     path = round_dir / "labels" / "sim.jsonl"
     io.atomic_write(path, lambda tmp: append_records(tmp, labels))
@@ -332,7 +339,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         state = relabel_fn(state, params)
         jax.block_until_ready(state.replay.data)
         # The round's record describes the policy: its own episodes only.
-        truth = score_arrays(eps, [traj_id(i) for i in range(len(seeds))], ScoreConfig(),
+        truth = score_arrays(eps, [traj_id(i) for i in range(len(seeds))], hidden_score(cfg),
                              cfg.env.control_dt).total[n_guided:]
         own_success = episode_success(eps["success"], eps["done"])[n_guided:]
         rec = {"round": k, "env_step": step, "pairs_asked": len(pairs),
@@ -389,7 +396,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
                                                             cfg.query_episodes),
                               policy_params(state)) for b in range(n_batches)]
     fin = {k: np.concatenate([p[k] for p in parts])[:cfg.final_episodes] for k in parts[0]}
-    truth = score_arrays(fin, [traj_id(i) for i in range(len(fin["obs"]))], ScoreConfig(),
+    truth = score_arrays(fin, [traj_id(i) for i in range(len(fin["obs"]))], hidden_score(cfg),
                          cfg.env.control_dt).total
     learned = np.asarray(jax.jit(reward.trajectory_logits)(params, fin["obs"], fin["actions"],
                                                            _reward_arrays(fin)))
