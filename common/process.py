@@ -13,6 +13,7 @@ from collections.abc import MutableMapping
 from importlib import metadata
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+CPU_FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters"
 
 
 def cpu_lapack_workaround(environ: MutableMapping[str, str] = os.environ,
@@ -27,6 +28,14 @@ def cpu_lapack_workaround(environ: MutableMapping[str, str] = os.environ,
     that path. Returns whether the flag was added; a flag the user set is left alone.
     Must run before JAX creates its CPU backend (its first computation).
     """
+    flags = environ.get("XLA_FLAGS", "")
+    if not _jaxlib_below((0, 11), jaxlib_version) or CPU_SCHEDULER_FLAG in flags:
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}=false".strip()
+    return True
+
+
+def _jaxlib_below(version: tuple[int, int], jaxlib_version: str | None) -> bool:
     if jaxlib_version is None:
         try:
             jaxlib_version = metadata.version("jaxlib")
@@ -36,13 +45,28 @@ def cpu_lapack_workaround(environ: MutableMapping[str, str] = os.environ,
         major, minor = (int(p) for p in jaxlib_version.split(".")[:2])
     except ValueError:
         return False
+    return (major, minor) < version
+
+
+def cpu_compile_speedup(environ: MutableMapping[str, str] = os.environ,
+                        jaxlib_version: str | None = None) -> bool:
+    """Compile XLA:CPU fusions with the classic emitters under jaxlib < 0.11.
+
+    Why: an MJX program (every env rollout, SAC epoch and evaluation) spends most of a
+    short CPU run compiling, and the newer fusion emitters take about a third longer
+    to compile it for the same run time (BENCHMARKS.md, "Test suite wall-clock").
+    Only the CPU backend reads the flag; it is set only for the jaxlib versions it was
+    measured on, since XLA refuses a flag it no longer knows. Returns whether it was
+    added; a setting of the user's is left alone.
+    """
     flags = environ.get("XLA_FLAGS", "")
-    if (major, minor) >= (0, 11) or CPU_SCHEDULER_FLAG in flags:
+    if not _jaxlib_below((0, 11), jaxlib_version) or CPU_FUSION_EMITTERS_FLAG in flags:
         return False
-    environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}=false".strip()
+    environ["XLA_FLAGS"] = f"{flags} {CPU_FUSION_EMITTERS_FLAG}=false".strip()
     return True
 
 
 def set_defaults(environ: MutableMapping[str, str] = os.environ) -> None:
     """Every default a command sets for its process (an explicit setting wins)."""
     cpu_lapack_workaround(environ)
+    cpu_compile_speedup(environ)

@@ -7,7 +7,12 @@ import os
 import subprocess
 import sys
 
-from common.process import CPU_SCHEDULER_FLAG, cpu_lapack_workaround
+from common.process import (
+    CPU_FUSION_EMITTERS_FLAG,
+    CPU_SCHEDULER_FLAG,
+    cpu_compile_speedup,
+    cpu_lapack_workaround,
+)
 
 # 256 episodes x 3 steps: hung on 2 cores with jaxlib 0.10.2 (64 did not).
 _ROLLOUT = """
@@ -46,3 +51,21 @@ def test_a_few_hundred_envs_roll_out_on_the_cpu() -> None:
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "done 256" in out.stdout
+
+
+def test_compile_speedup_flag_only_for_old_jaxlib_and_never_over_the_users() -> None:
+    """The classic fusion emitters (faster XLA:CPU compiles) are a default of the
+    jaxlib they were measured on, beside the scheduler flag, never over the user's."""
+    env: dict = {}
+    assert cpu_compile_speedup(env, "0.10.2")
+    assert env["XLA_FLAGS"] == f"{CPU_FUSION_EMITTERS_FLAG}=false"
+    both = {"XLA_FLAGS": f"{CPU_SCHEDULER_FLAG}=false"}
+    assert cpu_compile_speedup(both, "0.10.2")
+    assert both["XLA_FLAGS"].split() == [f"{CPU_SCHEDULER_FLAG}=false",
+                                         f"{CPU_FUSION_EMITTERS_FLAG}=false"]
+    user = {"XLA_FLAGS": f"{CPU_FUSION_EMITTERS_FLAG}=true"}
+    assert not cpu_compile_speedup(user, "0.10.2") and user["XLA_FLAGS"].endswith("=true")
+    newer: dict = {}
+    assert not cpu_compile_speedup(newer, "0.11.2") and "XLA_FLAGS" not in newer
+    if cpu_compile_speedup({}, None):  # this jaxlib takes it: tests/conftest.py set it
+        assert f"{CPU_FUSION_EMITTERS_FLAG}=false" in os.environ["XLA_FLAGS"]
