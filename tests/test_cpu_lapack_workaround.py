@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from common.process import (
     CPU_FUSION_EMITTERS_FLAG,
     CPU_SCHEDULER_FLAG,
@@ -29,20 +31,25 @@ print("done", r.n_episodes)
 """
 
 
-def test_flag_added_only_for_old_jaxlib_and_never_over_the_users() -> None:
+@pytest.mark.parametrize("add, flag", [(cpu_lapack_workaround, CPU_SCHEDULER_FLAG),
+                                       (cpu_compile_speedup, CPU_FUSION_EMITTERS_FLAG)])
+def test_flag_added_only_for_old_jaxlib_and_never_over_the_users(add, flag) -> None:
+    """Each XLA:CPU default (the scheduler that hangs; the fusion emitters that compile
+    slowly) is set only for the jaxlib it was measured on, beside other flags, never
+    over the user's own setting."""
     env: dict = {}
-    assert cpu_lapack_workaround(env, "0.10.2")
-    assert env["XLA_FLAGS"] == f"{CPU_SCHEDULER_FLAG}=false"
+    assert add(env, "0.10.2")
+    assert env["XLA_FLAGS"] == f"{flag}=false"
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    assert cpu_lapack_workaround(env, "0.10.2")
+    assert add(env, "0.10.2")
     assert env["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
-                                        f"{CPU_SCHEDULER_FLAG}=false"]
-    user = {"XLA_FLAGS": f"{CPU_SCHEDULER_FLAG}=true"}
-    assert not cpu_lapack_workaround(user, "0.10.2") and user["XLA_FLAGS"].endswith("=true")
+                                        f"{flag}=false"]
+    user = {"XLA_FLAGS": f"{flag}=true"}
+    assert not add(user, "0.10.2") and user["XLA_FLAGS"].endswith("=true")
     newer: dict = {}
-    assert not cpu_lapack_workaround(newer, "0.11.2") and "XLA_FLAGS" not in newer
-    if cpu_lapack_workaround({}, None):  # this jaxlib needs it: tests/conftest.py set it
-        assert CPU_SCHEDULER_FLAG in os.environ["XLA_FLAGS"]
+    assert not add(newer, "0.11.2") and "XLA_FLAGS" not in newer
+    if add({}, None):  # this jaxlib takes it: tests/conftest.py set it
+        assert f"{flag}=false" in os.environ["XLA_FLAGS"]
 
 
 def test_a_few_hundred_envs_roll_out_on_the_cpu() -> None:
@@ -52,20 +59,3 @@ def test_a_few_hundred_envs_roll_out_on_the_cpu() -> None:
     assert out.returncode == 0, out.stderr[-2000:]
     assert "done 256" in out.stdout
 
-
-def test_compile_speedup_flag_only_for_old_jaxlib_and_never_over_the_users() -> None:
-    """The classic fusion emitters (faster XLA:CPU compiles) are a default of the
-    jaxlib they were measured on, beside the scheduler flag, never over the user's."""
-    env: dict = {}
-    assert cpu_compile_speedup(env, "0.10.2")
-    assert env["XLA_FLAGS"] == f"{CPU_FUSION_EMITTERS_FLAG}=false"
-    both = {"XLA_FLAGS": f"{CPU_SCHEDULER_FLAG}=false"}
-    assert cpu_compile_speedup(both, "0.10.2")
-    assert both["XLA_FLAGS"].split() == [f"{CPU_SCHEDULER_FLAG}=false",
-                                         f"{CPU_FUSION_EMITTERS_FLAG}=false"]
-    user = {"XLA_FLAGS": f"{CPU_FUSION_EMITTERS_FLAG}=true"}
-    assert not cpu_compile_speedup(user, "0.10.2") and user["XLA_FLAGS"].endswith("=true")
-    newer: dict = {}
-    assert not cpu_compile_speedup(newer, "0.11.2") and "XLA_FLAGS" not in newer
-    if cpu_compile_speedup({}, None):  # this jaxlib takes it: tests/conftest.py set it
-        assert f"{CPU_FUSION_EMITTERS_FLAG}=false" in os.environ["XLA_FLAGS"]
