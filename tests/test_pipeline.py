@@ -1,11 +1,12 @@
 """The whole study end to end at toy size: `make paper`'s driver, then its report.
 
 One study covers the baseline, both paper-style RLHF runs, the fine-tuning variant,
-the oracle (from scratch and fine-tuned), a re-run against another rater pool, the
-assessment of every policy (and the scripted reference) and the report, with every
-SAC run of a call (the oracle's too) on one compiled program. It is split over two
-calls sharing a run root, as a GPU machine with a per-command time limit needs: the
-second trains only what the first left out, and writes the report of the whole.
+the oracle (from scratch and fine-tuned), both online runs and a re-run of one against
+another rater pool, the assessment of every policy (and the scripted reference) and
+the report, with every SAC run of a call (the oracle's too) on one compiled program.
+It is split over two calls sharing a run root, as a GPU machine with a per-command
+time limit needs: the second trains only what the first left out, and writes the
+report of the whole.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ TOY = [
     "--baseline_sac.min_replay_size=256", "--rlhf_sac.min_replay_size=256",
     "--finetune_sac.min_replay_size=256", "--oracle_sac.num_timesteps=1024",
     "--oracle_sac.num_evals=1", "--oracle_sac.min_replay_size=256",
-    "--pools=reweighted", "--pool_variant=rlhf_small", "--video_episodes=1",
+    "--pools=reweighted", "--pool_variant=online_disagreement", "--video_episodes=1",
     # Online: two rounds (6 then 4 pairs: the budget is large_pairs) over 1024 steps.
     "--online.sac.num_timesteps=1024", "--online.query_every=512",
     "--online.sac.min_replay_size=256", "--online.sac.eval_episodes=8",
@@ -37,7 +38,8 @@ TOY = [
     "--online.final_episodes=8",
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
-            "online_uniform", "online_disagreement", "rlhf_small_pool_reweighted", "scripted",
+            "online_uniform", "online_disagreement", "online_disagreement_pool_reweighted",
+            "scripted",
             "ours_p6"}
 
 
@@ -185,22 +187,26 @@ def test_oracle_gold_watch_and_other_pool(study):
         assert json.loads((root / run / "rlhf_config.json").read_text())["shaping"] == 0
     ft = json.loads((root / "oracle_ft" / "sac" / "config.json").read_text())
     assert ft["extra"]["init_from"].endswith("baseline")
-    for run in ("baseline", "rlhf_large/sac", "ours/sac", "rlhf_small_pool_reweighted/sac"):
+    for run in ("baseline", "rlhf_large/sac", "ours/sac"):
         lines = (root / run / "metrics.jsonl").read_text().splitlines()
         assert all("eval/reward/gold" in json.loads(ln) for ln in lines if "eval/return" in ln)
-    # The pool re-run's labels came from the reweighted pool, and its gold is its score.
-    agreement = json.loads((root / "rlhf_small_pool_reweighted" / "dataset" / "eval" /
-                            "sim_agreement_s0.json").read_text())
-    assert agreement["score"]["w_jerk"] == 1.0 and agreement["score"]["w_progress"] == 0.5
-    pooled = results["rlhf_small_pool_reweighted"]
-    assert pooled["pool"] == "reweighted" and pooled["labels_used"] == 6
+    # The pool re-run (of the online variant) asked its pairs of the reweighted pool and
+    # was judged by that pool's score, on the first online run's compiled programs.
+    run = root / "online_disagreement_pool_reweighted"
+    assert json.loads((run / "config.json").read_text())["online"]["pool"] == "reweighted"
+    summary = json.loads((run / "summary.json").read_text())
+    weights = summary["true_score_weights"]
+    assert weights["w_jerk"] == 1.0 and weights["w_progress"] == 0.5
+    assert summary["programs_compiled"] == 0 and summary["selection"] == "disagreement"
+    pooled = results["online_disagreement_pool_reweighted"]
+    assert pooled["pool"] == "reweighted" and pooled["labels_used"] == 10
     assert results["oracle"]["labels_used"] == 0 and results["ours"]["labels_used"] == 10
     for res in results.values():
         assert len(res["humanness_by_pool"]["reweighted"]["ratings"]) == 6
     md = (root / "report.md").read_text()
     t3 = _md_table(md, "Table III")
     by = {(r["variant"], r["rated by"]): r for r in t3}
-    lab = tables.policy_label("rlhf_small_pool_reweighted")
+    lab = tables.policy_label("online_disagreement_pool_reweighted")
     h = pooled["humanness_by_pool"]["reweighted"]
     assert by[(lab, "reweighted")]["humanness mean (sd)"] == f"{h['mean']:.2f} ({h['sd']:.2f})"
     assert by[(tables.policy_label("oracle"), "default")]["labels used"].startswith("none")

@@ -214,8 +214,10 @@ class _Programs:
 
 def _program_key(cfg: OnlineConfig) -> OnlineConfig:
     """The part of a config its programs depend on: not where it writes, how it picks
-    pairs, or how many it may ask for (those are data of the loop, not of a program)."""
-    return dataclasses.replace(cfg, out="", selection="uniform", label_budget=1)
+    pairs, how many it may ask for or who labels them (those are data of the loop, not
+    of a program)."""
+    return dataclasses.replace(cfg, out="", selection="uniform", label_budget=1,
+                               pool="default")
 
 
 def _make_programs(cfg: OnlineConfig) -> _Programs:
@@ -407,6 +409,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         "pairs_asked": data.pairs_asked, "labels": len(data.labels), "rounds": len(rounds),
         "env_steps": int(state.training.env_steps),
         "final_true_score": float(truth.mean()),
+        # The weights the true score (and the simulated labels) judged by.
+        "true_score_weights": to_dict(hidden_score(cfg)),
         "final_success_stochastic": float(episode_success(fin["success"], fin["done"]).mean()),
         "final_eval": final_eval.to_dict(),
         "final_reward_agreement": _agreement(learned, truth),
