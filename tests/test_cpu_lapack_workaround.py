@@ -58,4 +58,3 @@ def test_a_few_hundred_envs_roll_out_on_the_cpu() -> None:
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "done 256" in out.stdout
-

@@ -165,10 +165,11 @@ def from_clone(online: OnlineConfig, pretrain_updates: int, pretrain_episodes: i
 def gpu_clone() -> OnlineConfig:
     """`gpu` from the clone (3 x 24k updates on 1024 episodes a round, clone-only for
     the first round): the clone alone already places the cup, so it trains half as long
-    (2M steps), 1000 pairs in its first 10 rounds."""
+    (2M steps): 10 rounds of 50 pairs, 500 pairs (1000 preferences)."""
     g = gpu()
     return from_clone(dataclasses.replace(g, sac=dataclasses.replace(g.sac,
-                                                                     num_timesteps=2_048_000)),
+                                                                     num_timesteps=2_048_000),
+                                          label_budget=500),
                       pretrain_updates=24_000, pretrain_episodes=1024, bc_only_until=204_800)
 
 

@@ -157,12 +157,13 @@ def hidden_score(cfg: OnlineConfig) -> ScoreConfig:
 
 
 def ask_simulated(round_dir: Path, ds_arrays: Mapping[str, np.ndarray], ids: Sequence[str],
-                  pairs: Sequence[Pair], cfg: OnlineConfig, round_index: int
-                  ) -> list[PreferenceLabel]:
-    """Label a round's pairs with the simulated pool; written to ``<round>/labels/`` and
-    read back from there, the path people's labels take too."""
+                  pairs: Sequence[Pair], cfg: OnlineConfig, round_index: int,
+                  weights: ScoreConfig) -> list[PreferenceLabel]:
+    """Label a round's pairs with the simulated pool, judging by ``weights``
+    (`hidden_score`); written to ``<round>/labels/`` and read back from there, the path
+    people's labels take too."""
     pool, _ = resolve_pool(cfg.pool, cfg.env.control_dt)
-    scores = score_arrays(ds_arrays, ids, hidden_score(cfg), cfg.env.control_dt)
+    scores = score_arrays(ds_arrays, ids, weights, cfg.env.control_dt)
     labels = label_pairs(scores, pairs, pool, seed=cfg.seed * 100_003 + round_index)
     path = round_dir / "labels" / "sim.jsonl"
     io.atomic_write(path, lambda tmp: append_records(tmp, labels))
@@ -245,6 +246,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
     then compiles nothing.
     """
     t_start = time.perf_counter()
+    weights = hidden_score(cfg)  # a pool that cannot be read stops here, before any output
     out = Path(cfg.out) if cfg.out else Path("runs") / f"online-{cfg.selection}-{io.stamp()}"
     if (out / "config.json").exists():
         raise ConfigError(f"{out} already holds a run; pick a new --out")
@@ -313,7 +315,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         save_pairs(round_dir, pairs, meta={"method": f"online {cfg.selection}", "round": k})
         t1 = time.perf_counter()
         if cfg.labeller == "sim":
-            got = ask_simulated(round_dir, arrays, ds.ids, pairs, cfg, k)
+            got = ask_simulated(round_dir, arrays, ds.ids, pairs, cfg, k, weights)
         else:
             got = ask_people(round_dir, pairs, cfg, log)
         t_label = time.perf_counter() - t1
@@ -341,7 +343,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         state = relabel_fn(state, params)
         jax.block_until_ready(state.replay.data)
         # The round's record describes the policy: its own episodes only.
-        truth = score_arrays(eps, [traj_id(i) for i in range(len(seeds))], hidden_score(cfg),
+        truth = score_arrays(eps, [traj_id(i) for i in range(len(seeds))], weights,
                              cfg.env.control_dt).total[n_guided:]
         own_success = episode_success(eps["success"], eps["done"])[n_guided:]
         rec = {"round": k, "env_step": step, "pairs_asked": len(pairs),
@@ -398,7 +400,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
                                                             cfg.query_episodes),
                               policy_params(state)) for b in range(n_batches)]
     fin = {k: np.concatenate([p[k] for p in parts])[:cfg.final_episodes] for k in parts[0]}
-    truth = score_arrays(fin, [traj_id(i) for i in range(len(fin["obs"]))], hidden_score(cfg),
+    truth = score_arrays(fin, [traj_id(i) for i in range(len(fin["obs"]))], weights,
                          cfg.env.control_dt).total
     learned = np.asarray(jax.jit(reward.trajectory_logits)(params, fin["obs"], fin["actions"],
                                                            _reward_arrays(fin)))
@@ -410,7 +412,7 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         "env_steps": int(state.training.env_steps),
         "final_true_score": float(truth.mean()),
         # The weights the true score (and the simulated labels) judged by.
-        "true_score_weights": to_dict(hidden_score(cfg)),
+        "true_score_weights": to_dict(weights),
         "final_success_stochastic": float(episode_success(fin["success"], fin["done"]).mean()),
         "final_eval": final_eval.to_dict(),
         "final_reward_agreement": _agreement(learned, truth),
