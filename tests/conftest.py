@@ -12,3 +12,23 @@ set_defaults()
 if (_cache := compile_cache_dir()) is not None:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     enable_compile_cache()
+
+# STRETCH_COMPILE_LOG=FILE appends one line per XLA compilation and per persistent-cache
+# hit (worker, test, program, seconds): where a cold suite's time goes.
+if (_compile_log := os.environ.get("STRETCH_COMPILE_LOG")):
+    import logging
+
+    import jax
+
+    class _CompileLine(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            msg = record.getMessage()
+            if "XLA compilation" not in msg and "cache hit" not in msg:
+                return
+            test = os.environ.get("PYTEST_CURRENT_TEST", "-")
+            worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+            with open(_compile_log, "a") as f:
+                f.write(f"{record.created:.1f}\t{worker}\t{test}\t{msg.splitlines()[0]}\n")
+
+    jax.config.update("jax_log_compiles", True)
+    logging.getLogger("jax").addHandler(_CompileLine())
