@@ -186,15 +186,17 @@ def cpu_preset() -> SACConfig:
 
 
 def gpu_preset() -> SACConfig:
-    """One H100, ~10 minutes: 1024 envs, replay ratio 8 (8 x 1024 samples per 1024 new).
+    """One GPU: 1024 envs, replay ratio 8 (8 x 1024 samples per 1024 new).
 
-    Sized so one batched env step and its 8 updates take similar time.
+    Sized so one batched env step and its 8 updates take similar time; 6M steps is
+    where the hand-coded baseline ends above 95% success (BENCHMARKS.md, "RLHF against
+    the baseline"), evaluated every 600k steps.
     """
     return SACConfig(
-        num_envs=1024, num_timesteps=12_000_000, batch_size=1024, grad_updates_per_step=8,
+        num_envs=1024, num_timesteps=6_000_000, batch_size=1024, grad_updates_per_step=8,
         learning_rate=3e-4, discounting=0.97, reward_scaling=1.0, min_replay_size=32_768,
         max_replay_size=2_097_152, hidden_sizes=(256, 256, 256), layer_norm=True,
-        num_evals=20, eval_episodes=512, checkpoint_every=5,
+        num_evals=10, eval_episodes=512, checkpoint_every=5,
     )
 
 
