@@ -47,6 +47,24 @@ def collected(tiny, tmp_path_factory) -> Path:
     return save_dataset(ds, tmp_path_factory.mktemp("c") / "tiny")
 
 
+@pytest.mark.parametrize(("n", "batch", "calls"), [(3, 8, [4]), (5, 8, [8]), (9, 4, [4, 4, 4])])
+def test_batches_are_the_dataset_rounded_up_to_a_power_of_two(collected, n, batch, calls):
+    """Datasets of nearby sizes share one compiled program: a batch is the size rounded
+    up to a power of two (at most batch_size); the padding is dropped."""
+    template = load_dataset(collected).arrays
+    seen: list[int] = []
+
+    def fake(keys, source, std, rho, sac_params):
+        seen.append(keys.shape[0])
+        return {k: np.zeros((keys.shape[0], *v.shape[1:]), v.dtype) for k, v in template.items()}
+
+    cfg = CollectConfig(n_trajectories=n, batch_size=batch, seed=3,
+                        env=EnvConfig(episode_length=HORIZON))
+    ds = collect(cfg, log=lambda _: None, rollout=fake)
+    assert seen == calls
+    assert all(len(v) == n for v in ds.arrays.values())
+
+
 def test_plan_is_exact_and_reproducible() -> None:
     assert source_counts(10, (0.15, 0.65, 0.0, 0.2)) == [2, 6, 0, 2]
     assert sum(source_counts(7, (1, 1, 1, 0))) == 7

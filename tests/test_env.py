@@ -246,19 +246,16 @@ def test_composes_with_brax_training_wrappers(env):
     np.testing.assert_array_equal(np.asarray(s.info["truncation"]), [1.0, 1.0])
 
 
-def test_mjx_and_cpu_mujoco_agree(env, jit_reset):
-    """Replay MJX's servo targets (ramped per substep) on C MuJoCo; trajectories match."""
+def test_mjx_and_cpu_mujoco_agree(env, jit_reset, scripted_rollout):
+    """Replay MJX's servo targets (ramped per substep) on C MuJoCo; trajectories match.
+    The actions: the scripted controller's first 20 of the shared rollout's first
+    episode, from that episode's start (its reset key, as `rollout` derives it)."""
     from mjx_stretch import fidelity
 
-    ctl = ScriptedController(env)
-
-    def episode(key):
-        s0 = env.reset(key)
-        _, acts = jax.lax.scan(lambda s, _: (env.step(s, ctl.act(s)), ctl.act(s)), s0,
-                               None, length=20)
-        return s0, acts
-
-    s0, acts = jax.jit(episode)(jax.random.PRNGKey(42))
+    k_reset = jax.random.split(jax.random.split(jax.random.PRNGKey(42), BATCH)[0])[0]
+    s0 = jit_reset(k_reset)
+    np.testing.assert_allclose(np.asarray(s0.obs), scripted_rollout["obs"][0, 0], atol=1e-6)
+    acts = jp.asarray(scripted_rollout["actions"][0, :20])
     starts = jax.tree.map(lambda x: x[None], s0)
     run = fidelity.rollout(env, starts, acts[None])
     qc = fidelity.replay_in_c(env, run)
@@ -311,16 +308,10 @@ def test_warp_backend_needs_warp_lang():
         CupPlacementEnv(EnvConfig(impl="warp"))
 
 
-def test_fresh_cups_stay_on_the_floor(env):
+def test_fresh_cups_stay_on_the_floor(jit_reset, jit_step):
     """Regression: MJX's plane-cylinder contact launched upright cups at some yaws."""
-
-    @jax.jit
-    def first_step_heights(keys):
-        s = jax.vmap(env.reset)(keys)
-        s1 = jax.vmap(env.step)(s, jp.zeros((keys.shape[0], 6)))
-        return s1.pipeline_state.qpos[:, 10]
-
-    z = np.asarray(first_step_heights(jax.random.split(jax.random.PRNGKey(0), 32)))
+    z = np.array([float(jit_step(jit_reset(k), jp.zeros(6)).pipeline_state.qpos[10])
+                  for k in jax.random.split(jax.random.PRNGKey(0), 32)])
     assert np.all(np.abs(z - 0.05) < 2e-3), z
 
 

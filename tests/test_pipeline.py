@@ -5,8 +5,8 @@ the oracle (from scratch and fine-tuned), both online runs and a re-run of one a
 another rater pool, the assessment of every policy (and the scripted reference) and
 the report, with every SAC run of a call (the oracle's too) on one compiled program.
 It is split over two calls sharing a run root, as a GPU machine with a per-command
-time limit needs: the second trains only what the first left out, and writes the
-report of the whole.
+time limit needs: the second, a process of its own as there, trains only what the
+first left out, and writes the report of the whole.
 """
 
 from __future__ import annotations
@@ -14,6 +14,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,10 +52,15 @@ def study(tmp_path_factory):
     paper.main(["--preset=cpu", f"--run_root={root}", "--render=false",
                 "--policies=baseline,rlhf_large,ours", *TOY])
     assert not (root / "paper" / "rlhf_small").exists()
-    results = paper.main(["--preset=cpu", f"--run_root={root}",
-                          "--policies=rlhf_small,oracle,oracle_ft,online_uniform,"
-                          "online_disagreement,ours_p6", *TOY])
-    return root / "paper", results
+    # A new process, as a GPU machine's second call is: it lowers the first call's
+    # programs as the first did, so the persistent cache has them (within one process
+    # JAX may lower a program again with its private functions duplicated: a new key).
+    done = subprocess.run(
+        [sys.executable, "-m", "study.paper", "--preset=cpu", f"--run_root={root}",
+         "--policies=rlhf_small,oracle,oracle_ft,online_uniform,online_disagreement,ours_p6",
+         *TOY], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return root / "paper", json.loads((root / "paper" / "results.json").read_text())["results"]
 
 
 def test_every_policy_is_assessed(study):

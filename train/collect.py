@@ -278,7 +278,10 @@ def collect(cfg: CollectConfig, log: Callable[[str], None] = print,
                     "config": io.to_json(sac_conf)}
     if rollout is None:
         rollout = make_rollout(CupPlacementEnv(cfg.env), sac_policy, cfg.sac_deterministic)
-    n, b = cfg.n_trajectories, min(cfg.batch_size, cfg.n_trajectories)
+    # A batch is the dataset's size rounded up to a power of two (at most batch_size):
+    # datasets of nearby sizes then share one compiled program, at under 2x the work.
+    n = cfg.n_trajectories
+    b = min(cfg.batch_size, 1 << (n - 1).bit_length())
     keys = np.stack([np.asarray(jax.random.PRNGKey(int(s))) for s in plan.seeds])
     chunks: list[dict[str, np.ndarray]] = []
     t0 = time.time()
