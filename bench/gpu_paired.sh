@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issue 17's comparison on one GPU: the online run from the clone (train.online
 # --preset=gpu_clone, learned reward, sized by EXTRA) and the GPU preset's SAC baseline
-# (study.baseline --preset=gpu, cut at BASELINE_STEPS), trained side by side (their
+# (study.baseline --preset=gpu; BASELINE_STEPS overrides its 6M steps, keeping its
+# 600k-step evaluation cadence), trained side by side (their
 # compilations overlap), then the online policy assessed against the baseline on the
 # same 1000 start states, 200 rated (eval.assess --against: paired t, Wilcoxon,
 # McNemar).
@@ -15,17 +16,17 @@ set -u
 work=/tmp/runs/paired
 if [ "${1:-}" = --work ]; then
   cd /tmp/paired_repo || exit 1
-  export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
+  export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable PYTHONUNBUFFERED=1
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
   start=$(date +%s)
   ( timeout ${ONLINE_S:-1500} python -m train.online --preset=gpu_clone --out=$work/online \
       --learned_weight=1 --hand_weight=0 \
-      ${EXTRA:---sac.num_timesteps=819200 --label_budget=200} 2>&1 | grep -v -i warp \
-      | sed 's/^/[online] /'
+      ${EXTRA:---sac.num_timesteps=819200 --label_budget=200} 2>&1 | grep --line-buffered -v -i warp \
+      | sed -u 's/^/[online] /'
     echo "[online] wall: $(( $(date +%s) - start )) s" ) &
   ( timeout ${BASELINE_S:-1500} python -m study.baseline --preset=gpu --run_root=$work \
-      --sac.num_timesteps=${BASELINE_STEPS:-6000000} --sac.num_evals=${BASELINE_EVALS:-10} \
-      --sac.checkpoint_replay=false 2>&1 | grep -v -i warp | sed 's/^/[baseline] /'
+      ${BASELINE_STEPS:+--sac.num_timesteps=$BASELINE_STEPS --sac.num_evals=$((BASELINE_STEPS / 600000))} \
+      --sac.checkpoint_replay=false 2>&1 | grep --line-buffered -v -i warp | sed -u 's/^/[baseline] /'
     echo "[baseline] wall: $(( $(date +%s) - start )) s" ) &
   wait
   base=$(ls -d $work/baseline-* | head -1)
