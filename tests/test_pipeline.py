@@ -58,7 +58,8 @@ def study(tmp_path_factory):
     done = subprocess.run(
         [sys.executable, "-m", "study.paper", "--preset=cpu", f"--run_root={root}",
          "--policies=rlhf_small,oracle,oracle_ft,online_uniform,online_disagreement,ours_p6",
-         *TOY], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+         *TOY], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
+        timeout=3600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return root / "paper", json.loads((root / "paper" / "results.json").read_text())["results"]
 
