@@ -86,6 +86,13 @@ def episode_success(success: Any, done: Any) -> np.ndarray:
     return np.asarray(final_value(jnp.asarray(success, jnp.float32), done)) > 0.5
 
 
+def episode_keys(rng: jax.Array, n_episodes: int) -> tuple[jax.Array, jax.Array]:
+    """`rollout`'s keys: each episode's reset key and its action-key seed, [B, 2] each
+    (a test can rebuild an episode's start from them)."""
+    k_reset, k_act = jax.vmap(jax.random.split, out_axes=1)(jax.random.split(rng, n_episodes))
+    return k_reset, k_act
+
+
 def rollout(env: Env, policy: StatePolicy, rng: jax.Array, n_episodes: int,
             episode_length: int | None = None) -> dict[str, jax.Array]:
     """Run ``n_episodes`` fixed-horizon episodes; return per-step arrays.
@@ -100,8 +107,7 @@ def rollout(env: Env, policy: StatePolicy, rng: jax.Array, n_episodes: int,
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
     horizon = episode_length or env.config.episode_length  # type: ignore[attr-defined]
     feats_fn = getattr(env, "trajectory_features", None)
-    k_reset, k_act = jax.vmap(jax.random.split, out_axes=1)(
-        jax.random.split(rng, n_episodes))
+    k_reset, k_act = episode_keys(rng, n_episodes)
     s0 = jax.vmap(env.reset)(k_reset)
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, horizon))(k_act), 0, 1)
 

@@ -18,7 +18,7 @@ from mjx_stretch.rewards import (
     context_from_arrays,
     dummy_context,
 )
-from mjx_stretch.rollout import dataset_arrays, make_rollout_fn
+from mjx_stretch.rollout import dataset_arrays, episode_keys, make_rollout_fn
 from mjx_stretch.scripted import ScriptedController
 
 BATCH = 8
@@ -249,11 +249,10 @@ def test_composes_with_brax_training_wrappers(env):
 def test_mjx_and_cpu_mujoco_agree(env, jit_reset, scripted_rollout):
     """Replay MJX's servo targets (ramped per substep) on C MuJoCo; trajectories match.
     The actions: the scripted controller's first 20 of the shared rollout's first
-    episode, from that episode's start (its reset key, as `rollout` derives it)."""
+    episode, from that episode's start (its reset key, `episode_keys`)."""
     from mjx_stretch import fidelity
 
-    k_reset = jax.random.split(jax.random.split(jax.random.PRNGKey(42), BATCH)[0])[0]
-    s0 = jit_reset(k_reset)
+    s0 = jit_reset(episode_keys(jax.random.PRNGKey(42), BATCH)[0][0])
     np.testing.assert_allclose(np.asarray(s0.obs), scripted_rollout["obs"][0, 0], atol=1e-6)
     acts = jp.asarray(scripted_rollout["actions"][0, :20])
     starts = jax.tree.map(lambda x: x[None], s0)
