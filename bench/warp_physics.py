@@ -1,7 +1,7 @@
 """The cup env on MJX's Warp backend against its JAX backend: speed and correctness.
 
     python -m bench.warp_physics --impls=jax,warp --batches=1024,4096,16384,65536 \\
-        --out=warp.json                    # a CUDA GPU with warp-lang (bench/gpu_warp_*.sh)
+        --out=warp.json                    # a CUDA GPU with warp-lang (bench/gpu_warp.sh)
     python -m bench.warp_physics --impls=jax --batches=8 --steps=5 --scripted_episodes=8
                                            # the JAX half, seconds on a CPU
 

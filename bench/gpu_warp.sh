@@ -1,0 +1,94 @@
+#!/usr/bin/env bash
+# MJX's Warp backend against its JAX backend on one GPU (issues 14 and 18), as work that
+# runs in a process session of its own (setsid) on the warm device machine and outlives
+# one call's limit; each call adds what it carries, waits up to WAIT_S and brings back
+# what is finished. warp-lang is too large for one call (bench/warp_parts.sh), so:
+#   call 1: carry [".wheels", ".warp/part_aa"]                     starts the work
+#   call 2: carry [".warp/part_ab", ".warp/part_ac", ".warp/SHA256"] the rest of warp-lang
+#   call 3...: carry []                                            waits, brings back
+# The stages, one after another, so the GPU never waits between calls:
+#   1. bench.warp_physics on JAX: the scripted controller over 1000 episodes, the held
+#      cup (standing, turning, wrist), env steps/s at BATCHES (warp_jax.json; WARP_ARGS:
+#      more of its flags, for both backends);
+#   2. once every piece is there: warp-lang reassembled (sha256 checked) and unpacked,
+#      then the same on Warp and on Warp with NOSLIP noslip iterations (warp.json);
+#   3. if Warp stepped the env: SAC (bench.sac_sweep, SAC_RUNS, default the GPU preset)
+#      timed to 90% and 95% success on Warp, then on JAX (sweep_warp.json, sweep_jax.json;
+#      SAC_IMPLS="" skips it).
+# $OUT gets warp.log and the JSON written so far; DONE when all stages ended, FAILED
+# (with the reason) when one could not start.
+set -u -o pipefail
+work=/tmp/warpwork
+if [ "${1:-}" = --work ]; then
+  cd /tmp/warp_repo || exit 1
+  export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable PYTHONUNBUFFERED=1
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  # PyPI's warp-lang 1.18.0 is built with CUDA 13 and needs an R580 or newer driver.
+  drv=$(nvidia-smi --query-gpu=driver_version --format=csv,noheader | head -1 | cut -d. -f1)
+  [ "${drv:-0}" -ge 580 ] || echo "driver $drv: older than R580, warp-lang 1.18.0 will not load"
+  start=$(date +%s)
+  stage() { echo "== $1 at $(( $(date +%s) - start )) s"; }
+  args="--batches=${BATCHES:-1024,4096,16384,65536} --scripted_episodes=${EPISODES:-1000} ${WARP_ARGS:-}"
+  stage "1: JAX backend"
+  timeout ${JAX_S:-600} python -m bench.warp_physics --impls=jax $args --out=$work/warp_jax.json \
+    2>&1 | grep --line-buffered -v -i "import warp\|import mujoco_warp"
+  stage "2: waiting for warp-lang's pieces"
+  until [ -f $work/parts/part_ab ] && [ -f $work/parts/part_ac ] && [ -f $work/parts/SHA256 ]; do
+    sleep 5
+  done
+  cat $work/parts/part_a? > /tmp/warp_min.tar.xz
+  if ! echo "$(cat $work/parts/SHA256)  /tmp/warp_min.tar.xz" | sha256sum -c -; then
+    echo "warp-lang's pieces do not match their sha256" > $work/FAILED; exit 1
+  fi
+  tar xJf /tmp/warp_min.tar.xz -C /tmp/site && rm /tmp/warp_min.tar.xz
+  python -c "import warp as wp; wp.init(); print('warp', wp.__version__, wp.get_cuda_devices())"
+  stage "2: Warp backend"
+  timeout ${WARP_S:-900} python -m bench.warp_physics --impls=warp --noslip=${NOSLIP:-10} $args \
+    --out=$work/warp.json 2>&1
+  if [ -n "${SAC_IMPLS-warp,jax}" ] && python - $work/warp.json <<'EOF'
+import json, sys
+rows = json.load(open(sys.argv[1]))["rows"]
+sys.exit(0 if any(r["impl"] == "warp" and r.get("finite") for r in rows) else 1)
+EOF
+  then
+    export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_sac   # cold: compilation is in the time
+    for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
+      stage "3: SAC on $impl"
+      timeout $(( ${SAC_BUDGET_S:-300} + 60 )) python -m bench.sac_sweep --env_impl=$impl \
+        --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
+        --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
+        --out=$work/sweep_$impl.json 2>&1 | grep --line-buffered -v -i "import warp"
+    done
+  else
+    stage "3: skipped (no finite Warp throughput row, or SAC_IMPLS empty)"
+  fi
+  stage "all done"
+  touch $work/DONE
+  exit 0
+fi
+
+: "${OUT:?run this on the device machine, where \$OUT is set}"
+mkdir -p $work/parts
+for f in .warp/part_aa .warp/part_ab .warp/part_ac .warp/SHA256; do
+  # Copied whole, then renamed: the work never reads a piece half-written.
+  [ -f "$f" ] && [ ! -f "$work/parts/${f#.warp/}" ] && cp "$f" "$work/parts/.tmp" \
+    && mv "$work/parts/.tmp" "$work/parts/${f#.warp/}" && echo "kept $f"
+done
+if [ ! -f $work/started ]; then
+  [ -d .wheels ] || { echo "the first call carries .wheels (and .warp/part_aa)"; exit 2; }
+  pip install -q --no-deps --target /tmp/site .wheels/*.whl > /tmp/pip.log 2>&1 \
+    || { tail -5 /tmp/pip.log; exit 1; }
+  rm -rf /tmp/warp_repo && mkdir /tmp/warp_repo && cp -r $(ls -A | grep -v '^\.warp$') /tmp/warp_repo/
+  setsid nohup bash /tmp/warp_repo/bench/gpu_warp.sh --work > $work/warp.log 2>&1 < /dev/null &
+  touch $work/started
+  echo "started the work in its own session"
+fi
+deadline=$(( $(date +%s) + ${WAIT_S:-540} ))
+while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && [ $(date +%s) -lt $deadline ]; do
+  sleep 5
+done
+tail -c 7000 $work/warp.log
+cp $work/warp.log $work/*.json $OUT/ 2>/dev/null
+[ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
+[ -f $work/DONE ] && touch $OUT/DONE
+ls -la $OUT
