@@ -65,6 +65,7 @@ import numpy as np
 
 from common import cli, io
 from mjx_stretch.env import CupPlacementEnv, EnvConfig
+from mjx_stretch.rollout import batch_axes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,29 +99,6 @@ def make_env(impl: str, batch: int, bench: WarpBenchConfig, noslip: int = 0) -> 
         env.mj_model.opt.noslip_iterations = noslip
         env = env.with_model(env.mj_model)
     return env
-
-
-def batch_axes(tree: Any, impl: str) -> list[int | None]:
-    """vmap axis of each leaf of a tree holding ``mjx.Data`` (``jax.tree.leaves``
-    order): 0, or None for Warp's fields that have no env axis (``DATA_NON_VMAP``,
-    the shared contact buffer)."""
-    paths = [p for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
-    if impl != "warp":
-        return [0] * len(paths)
-    from mujoco.mjx._src.types import tree_path_to_attr_str
-    from mujoco.mjx.warp.types import DATA_NON_VMAP
-
-    def axis(path: Any) -> int | None:
-        names = [getattr(p, "name", None) for p in path]
-        if "pipeline_state" not in names:
-            return 0
-        sub = tuple(path[names.index("pipeline_state") + 1:])
-        try:
-            return None if tree_path_to_attr_str(sub) in DATA_NON_VMAP else 0
-        except (AssertionError, NotImplementedError):
-            return 0
-
-    return [axis(p) for p in paths]
 
 
 def vmap_states(fn: Any, state: Any, impl: str, returns_state: bool) -> Any:

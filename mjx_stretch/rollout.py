@@ -35,6 +35,31 @@ RolloutFn = Callable[[PyTree, PyTree, jax.Array], dict[str, Any]]
 StatePolicy = Callable[[State, jax.Array], jax.Array]
 
 
+def batch_axes(tree: Any, impl: str) -> list[int | None]:
+    """The vmap axis of each leaf (``jax.tree.leaves`` order) of a tree holding env
+    states: 0, or None for the Warp backend's fields with no env axis
+    (``DATA_NON_VMAP``: its contact buffer, shared by the whole batch and sized by
+    ``EnvConfig.warp_naconmax``).  Anything that batches, merges or sizes env states on
+    Warp must leave those fields alone."""
+    paths = [p for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
+    if impl != "warp":
+        return [0] * len(paths)
+    from mujoco.mjx._src.types import tree_path_to_attr_str
+    from mujoco.mjx.warp.types import DATA_NON_VMAP
+
+    def axis(path: Any) -> int | None:
+        names = [getattr(p, "name", None) for p in path]
+        if "pipeline_state" not in names:
+            return 0
+        sub = tuple(path[names.index("pipeline_state") + 1:])
+        try:
+            return None if tree_path_to_attr_str(sub) in DATA_NON_VMAP else 0
+        except (AssertionError, NotImplementedError):
+            return 0
+
+    return [axis(p) for p in paths]
+
+
 def scan_episodes(
     env: Env,
     state: State,

@@ -618,3 +618,40 @@ def test_baseline_evaluation_counts_are_checked():
         baseline.BaselineConfig(eval_episodes=-1)
     with pytest.raises(ConfigError, match="--video_episodes needs the final evaluation"):
         baseline.BaselineConfig(eval_episodes=0, video_episodes=2)
+
+
+def test_memory_estimate_counts_warps_shared_contact_buffer_once() -> None:
+    """On MJX's Warp backend the contact buffer (``DATA_NON_VMAP``) is one for the
+    whole batch, sized for it: counting it once per env made a 4096-env run look like
+    it needed 185 GiB and be refused."""
+    from brax.envs.base import State
+    from flax import struct
+
+    @struct.dataclass
+    class Contact:
+        pos: jax.Array
+
+    @struct.dataclass
+    class Pipe:
+        qpos: jax.Array
+        contact: Contact  # the path contact.pos is Warp's "contact__pos"
+
+    class FakeWarpEnv:
+        observation_size, action_size = 3, 2
+
+        def __init__(self, impl: str) -> None:
+            self.config = dataclasses.make_dataclass("C", [("impl", str)])(impl)
+
+        def reset(self, key: jax.Array) -> State:
+            z = jnp.zeros(())
+            return State(pipeline_state=Pipe(qpos=jnp.zeros(5), contact=Contact(
+                pos=jnp.zeros((1000, 3)))), obs=jnp.zeros(3), reward=z, done=z)
+
+    cfg = sac.SACConfig(num_envs=4, eval_episodes=6, max_replay_size=64)
+    per_env = 4 * (5 + 3 + 1 + 1)  # qpos, obs, reward, done (float32)
+    shared = 4 * 1000 * 3
+    warp = sac.estimate_memory(FakeWarpEnv("warp"), cfg)
+    assert warp["env_states"] == 2 * (4 * per_env + shared)
+    assert warp["eval_states"] == 6 * per_env + shared
+    jax_backend = sac.estimate_memory(FakeWarpEnv("jax"), cfg)  # every leaf is per env
+    assert jax_backend["env_states"] == 2 * 4 * (per_env + shared)

@@ -203,13 +203,21 @@ def estimate_memory(env: Any, config: SACConfig,
     XLA's temporaries come on top."""
     obs, act = int(env.observation_size), int(env.action_size)
     reset = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(reset))
+    # On Warp some fields (the contact buffer) are one per batch, not one per env.
+    impl = getattr(getattr(env, "config", None), "impl", "jax")
+    per_env = shared = 0
+    for x, axis in zip(jax.tree.leaves(reset), ro.batch_axes(reset, impl), strict=True):
+        nbytes = int(np.prod(x.shape)) * x.dtype.itemsize
+        if axis is None:
+            shared += nbytes
+        else:
+            per_env += nbytes
     extra = sum(int(np.prod(x.shape)) for k in replay_extras
                 for x in jax.tree.leaves(reset.info[k]))
     rows = config.max_replay_size // max(config.num_envs, 1)
     out = {"replay": rows * config.num_envs * (2 * obs + act + 4 + extra) * 4,
-           "env_states": 2 * config.num_envs * per_env,
-           "eval_states": config.eval_episodes * per_env}
+           "env_states": 2 * (config.num_envs * per_env + shared),
+           "eval_states": config.eval_episodes * per_env + shared}
     out["total"] = sum(out.values())
     return out
 
