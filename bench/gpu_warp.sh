@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# MJX's Warp backend against its JAX backend on one GPU (issues 14 and 18), as work that
-# runs in a process session of its own (setsid) on the warm device machine and outlives
-# one call's limit; each call adds what it carries, waits up to WAIT_S and brings back
-# what is finished. warp-lang is too large for one call (bench/warp_parts.sh), so:
+# Work on MJX's Warp backend on one GPU (issues 14, 17 and 18), run in a process session
+# of its own (setsid) on the warm device machine so that it outlives one call's limit;
+# each call adds what it carries, waits up to WAIT_S and brings back what is finished.
+# warp-lang is too large for one call (bench/warp_parts.sh), so:
 #   call 1: carry [".wheels", ".warp/part_aa"]                     starts the work
 #   call 2: carry [".warp/part_ab", ".warp/part_ac", ".warp/SHA256"] the rest of warp-lang
 #   call 3...: carry []                                            waits, brings back
-# The stages, one after another, so the GPU never waits between calls:
+# WORK=bench (the default), one stage after another, so the GPU never waits between calls:
 #   1. bench.warp_physics on JAX: the scripted controller over 1000 episodes, the held
 #      cup (standing, turning, wrist), env steps/s at BATCHES (warp_jax.json; WARP_ARGS:
 #      more of its flags, for both backends);
@@ -15,6 +15,11 @@
 #   3. if Warp stepped the env: SAC (bench.sac_sweep, SAC_RUNS, default the GPU preset)
 #      timed to 90% and 95% success on Warp, then on JAX (sweep_warp.json, sweep_jax.json;
 #      SAC_IMPLS="" skips it).
+# WORK=paper: `make paper PRESET=gpu` on Warp (study.paper --preset=gpu --env.impl=warp,
+#   contact capacity NACONMAX, no rendering: the report is rendered on a CPU machine,
+#   see bench/gpu_paper.sh), first Tables I-II's policies (TABLES_1_2, timed apart), then
+#   the rest into the same run root; PAPER_ARGS go to both. Every call brings back
+#   paper_gpu.tgz, the run directory less checkpoints, trajectory arrays and videos.
 # $OUT gets warp.log and the JSON written so far; DONE when all stages ended, FAILED
 # (with the reason) when one could not start.
 set -u -o pipefail
@@ -29,9 +34,11 @@ if [ "${1:-}" = --work ]; then
   start=$(date +%s)
   stage() { echo "== $1 at $(( $(date +%s) - start )) s"; }
   args="--batches=${BATCHES:-1024,4096,16384,65536} --scripted_episodes=${EPISODES:-1000} ${WARP_ARGS:-}"
-  stage "1: JAX backend"
-  timeout ${JAX_S:-600} python -m bench.warp_physics --impls=jax $args --out=$work/warp_jax.json \
-    2>&1 | grep --line-buffered -v -i "import warp\|import mujoco_warp"
+  if [ "${WORK:-bench}" = bench ]; then
+    stage "1: JAX backend"
+    timeout ${JAX_S:-600} python -m bench.warp_physics --impls=jax $args \
+      --out=$work/warp_jax.json 2>&1 | grep --line-buffered -v -i "import warp\|import mujoco_warp"
+  fi
   stage "2: waiting for warp-lang's pieces"
   until [ -f $work/parts/part_ab ] && [ -f $work/parts/part_ac ] && [ -f $work/parts/SHA256 ]; do
     sleep 5
@@ -42,6 +49,19 @@ if [ "${1:-}" = --work ]; then
   fi
   tar xJf /tmp/warp_min.tar.xz -C /tmp/site && rm /tmp/warp_min.tar.xz
   python -c "import warp as wp; wp.init(); print('warp', wp.__version__, wp.get_cuda_devices())"
+  if [ "${WORK:-bench}" = paper ]; then
+    paper="python -m study.paper --preset=gpu --run_root=$work/runs --render=false
+      --env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
+    stage "paper: Tables I-II (${TABLES_1_2:=baseline,rlhf_large,rlhf_small,ours})"
+    timeout ${PAPER_S:-3000} $paper --policies=$TABLES_1_2 ${PAPER_ARGS:-} 2>&1 \
+      | grep --line-buffered -v "^\[rlhf\]   epoch" || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
+    stage "paper: the rest"
+    timeout ${PAPER_S:-3000} $paper ${PAPER_ARGS:-} 2>&1 \
+      | grep --line-buffered -v "^\[rlhf\]   epoch" || { echo "the study failed" > $work/FAILED; exit 1; }
+    stage "all done"
+    touch $work/DONE
+    exit 0
+  fi
   stage "2: Warp backend"
   timeout ${WARP_S:-900} python -m bench.warp_physics --impls=warp --noslip=${NOSLIP:-10} $args \
     --out=$work/warp.json 2>&1
@@ -89,6 +109,8 @@ while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && [ $(date +%s) -lt $deadlin
 done
 tail -c 7000 $work/warp.log
 cp $work/warp.log $work/*.json $OUT/ 2>/dev/null
+[ -d $work/runs/paper ] && tar czf $OUT/paper_gpu.tgz -C $work/runs --exclude=checkpoints \
+  --exclude=trajectories.npz --exclude=videos paper
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
 ls -la $OUT

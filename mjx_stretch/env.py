@@ -153,10 +153,12 @@ class EnvConfig:
     reward: HandCodedRewardConfig = HandCodedRewardConfig()
     # MJX backend: "jax" (any device) or "warp" (MuJoCo Warp; CUDA GPU, needs warp-lang).
     impl: str = "jax"
-    # Warp only (0 = mujoco_warp's default): contact capacity summed over every env of
-    # the batch (Warp's contact buffer has no env axis), constraint rows per env.
+    # Warp only: contact capacity summed over every env of the largest batch any program
+    # runs (Warp's contact buffer has no env axis; about 32 an env here, and a batch
+    # past it loses contacts), required; constraint rows per env (0: mujoco_warp's
+    # guess from nv, 64, fewer than the 80 elliptic rows this model can use).
     warp_naconmax: int = 0
-    warp_njmax: int = 0
+    warp_njmax: int = 128
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_length, int) or self.episode_length <= 0:
@@ -193,6 +195,9 @@ class EnvConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"EnvConfig.{name} must be an int >= 0, got {v!r}")
+        if self.impl == "warp" and self.warp_naconmax == 0:
+            raise ValueError("EnvConfig.warp_naconmax must be set for the Warp backend: "
+                             "the contact capacity of the largest batch, about 32 x envs")
 
     @property
     def n_substeps(self) -> int:
@@ -245,6 +250,15 @@ def make_physics(mj_model: mujoco.MjModel, config: EnvConfig) -> Physics:
     jax.devices()[0] may belong to another host, and a closed-over array there cannot
     be compiled here)."""
     model = mjx.put_model(mj_model, device=jax.local_devices()[0], impl=config.impl)
+    if config.impl == "warp":
+        # The solver stops at the model's iteration caps by design (the settings the
+        # fidelity suite measured); Warp would say so at every step, tens of MB of log.
+        # Capacity overflows (contacts, constraint rows) still warn.
+        from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+        caps = OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS
+        model = model.tree_replace(
+            {"opt._impl.warn_overflow": int(model.opt._impl.warn_overflow) & ~int(caps)})
     n = config.n_substeps
 
     def integrate(data: mjx.Data, start: jax.Array, end: jax.Array) -> mjx.Data:
@@ -492,7 +506,7 @@ class CupPlacementEnv(Env):
         cfg = self.config
         if cfg.impl == "jax":
             return mjx.make_data(self.mjx_model)
-        return mjx.make_data(self.mj_model, impl="warp", naconmax=cfg.warp_naconmax or None,
+        return mjx.make_data(self.mj_model, impl="warp", naconmax=cfg.warp_naconmax,
                              njmax=cfg.warp_njmax or None)
 
     def _sample_goal(self, key: jax.Array, cup_local: jax.Array) -> jax.Array:

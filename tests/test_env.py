@@ -284,14 +284,17 @@ def test_bad_configuration_refused(env):
 
 
 def test_backend_option_checked():
-    """The MJX backend is "jax" or "warp"; Warp's capacities are whole numbers >= 0;
-    the command line reaches the option."""
+    """The MJX backend is "jax" or "warp"; Warp's capacities are whole numbers >= 0,
+    its contact capacity required; the command line reaches the option."""
     with pytest.raises(ValueError, match="impl must be 'jax' or 'warp'"):
         EnvConfig(impl="cuda")
     with pytest.raises(ValueError, match="warp_naconmax"):
         EnvConfig(warp_naconmax=-1)
     with pytest.raises(ValueError, match="warp_njmax"):
         EnvConfig(warp_njmax=2.5)
+    # Warp's default capacity is one world's: a batch would lose its contacts.
+    with pytest.raises(ValueError, match="warp_naconmax must be set"):
+        EnvConfig(impl="warp")
     assert override(EnvConfig(), {"impl": "warp", "warp_naconmax": "4096"}) == EnvConfig(
         impl="warp", warp_naconmax=4096)
 
@@ -304,7 +307,7 @@ def test_warp_backend_needs_warp_lang():
     if mjxw.WARP_INSTALLED:
         pytest.skip("warp-lang is installed here")
     with pytest.raises(RuntimeError, match="warp-lang is not installed"):
-        CupPlacementEnv(EnvConfig(impl="warp"))
+        CupPlacementEnv(EnvConfig(impl="warp", warp_naconmax=256))
 
 
 def test_fresh_cups_stay_on_the_floor(jit_reset, jit_step):
