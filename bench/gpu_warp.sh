@@ -15,11 +15,11 @@
 #   3. if Warp stepped the env: SAC (bench.sac_sweep, SAC_RUNS, default the GPU preset)
 #      timed to 90% and 95% success on Warp, then on JAX (sweep_warp.json, sweep_jax.json;
 #      SAC_IMPLS="" skips it).
-# WORK=paper: `make paper PRESET=gpu` on Warp (study.paper --preset=gpu --env.impl=warp,
-#   contact capacity NACONMAX, no rendering: the report is rendered on a CPU machine,
-#   see bench/gpu_paper.sh), first Tables I-II's policies (TABLES_1_2, timed apart), then
-#   the rest into the same run root; PAPER_ARGS go to both. Every call brings back
-#   paper_gpu.tgz, the run directory less checkpoints, trajectory arrays and videos.
+# WORK=paper: `make paper PRESET=gpu` on Warp (--env.impl=warp, contact capacity
+#   NACONMAX) through bench/gpu_paper.sh (no rendering: the report is rendered on a
+#   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
+#   timed apart), then the rest into the same run root; PAPER_ARGS go to both. A call
+#   brings back the paper_gpu.tgz and state.tgz of the last of the two that ended.
 # $OUT gets warp.log and the JSON written so far; DONE when all stages ended, FAILED
 # (with the reason) when one could not start.
 set -u -o pipefail
@@ -50,14 +50,17 @@ if [ "${1:-}" = --work ]; then
   tar xJf /tmp/warp_min.tar.xz -C /tmp/site && rm /tmp/warp_min.tar.xz
   python -c "import warp as wp; wp.init(); print('warp', wp.__version__, wp.get_cuda_devices())"
   if [ "${WORK:-bench}" = paper ]; then
-    paper="python -m study.paper --preset=gpu --run_root=$work/runs --render=false
-      --env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
+    # bench/gpu_paper.sh runs the study (one implementation of its run root, what it
+    # keeps and what it brings back); its output goes to $work/out, which calls copy.
+    mkdir -p $work/out
+    warp="--env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
     stage "paper: Tables I-II (${TABLES_1_2:=baseline,rlhf_large,rlhf_small,ours})"
-    timeout ${PAPER_S:-3000} $paper --policies=$TABLES_1_2 ${PAPER_ARGS:-} 2>&1 \
-      | grep --line-buffered -v "^\[rlhf\]   epoch" || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
+    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} \
+      PAPER_ARGS="$warp --policies=$TABLES_1_2 ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
+      || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
     stage "paper: the rest"
-    timeout ${PAPER_S:-3000} $paper ${PAPER_ARGS:-} 2>&1 \
-      | grep --line-buffered -v "^\[rlhf\]   epoch" || { echo "the study failed" > $work/FAILED; exit 1; }
+    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} PAPER_ARGS="$warp ${PAPER_ARGS:-}" \
+      bash bench/gpu_paper.sh || { echo "the study failed" > $work/FAILED; exit 1; }
     stage "all done"
     touch $work/DONE
     exit 0
@@ -108,9 +111,7 @@ while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && [ $(date +%s) -lt $deadlin
   sleep 5
 done
 tail -c 7000 $work/warp.log
-cp $work/warp.log $work/*.json $OUT/ 2>/dev/null
-[ -d $work/runs/paper ] && tar czf $OUT/paper_gpu.tgz -C $work/runs --exclude=checkpoints \
-  --exclude=trajectories.npz --exclude=videos paper
+cp $work/warp.log $work/*.json $work/out/*.tgz $OUT/ 2>/dev/null
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
 ls -la $OUT

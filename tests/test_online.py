@@ -210,6 +210,7 @@ def test_loop_runs_end_to_end_within_the_budget(online):
     assert summary["final_true_score"] == pytest.approx(res.summary["final_true_score"])
     assert 0.0 <= summary["final_eval"]["success_rate"] <= 1.0
     assert any(e.get("train/guided", 0) > 0 for e in res.epochs)  # SAC explored guided
+    assert not (res.out / ol.CLONE_DIR).exists()  # no clone: nothing to keep
 
 
 def test_reward_changes_never_retrace(online):
@@ -266,3 +267,20 @@ def test_memory_estimate_counts_the_stored_reward_inputs(online):
     rows = sac_cfg.max_replay_size // sac_cfg.num_envs
     assert with_inputs == rows * sac_cfg.num_envs * (width + 1) * 4  # it counts 4 scalars, not 3
     assert with_inputs > plain
+
+
+def test_a_run_from_the_clone_keeps_the_clone_as_a_policy_run(tmp_path):
+    """A run from an offline clone saves the clone as it was before RL and preferences
+    (the study assesses it beside online_clone: what SAC and the labels added)."""
+    from train.sac import load_policy
+
+    cfg = oc.from_clone(dataclasses.replace(oc.tiny(), out=str(tmp_path / "run"),
+                                            label_budget=4, pairs_per_round=4),
+                        pretrain_updates=20, pretrain_episodes=4)
+    res = ol.run_online(cfg, log=lambda m: None)
+    _, clone, clone_cfg = load_policy(res.out / ol.CLONE_DIR)
+    _, final, _ = load_policy(res.out / ol.POLICY_DIR)
+    assert clone_cfg.pretrain_updates == 20
+    assert "pretrain/eval" in res.summary
+    leaves = zip(jax.tree.leaves(clone), jax.tree.leaves(final), strict=True)
+    assert not all(np.array_equal(a, b) for a, b in leaves)  # SAC went on from the clone

@@ -357,8 +357,9 @@ def test_online_clone_runs_online_from_the_clone(preset, tmp_path):
     assert plain.sac.pretrain_updates == 0 and plain.query_deterministic == 0
     assert tables.policy_label("online_clone_p150").endswith("300 preferences")
     assert tables.table_iii_order({"online_clone_p50": {"labels_used": 50}, "baseline": {},
-                                   "online_clone": {"labels_used": 500}}) == [
-        "baseline", "online_clone_p50", "online_clone"]
+                                   "online_clone": {"labels_used": 500}, paper.CLONE: {}}) == [
+        "baseline", paper.CLONE, "online_clone_p50", "online_clone"]
+    assert "before RL" in tables.policy_label(paper.CLONE)
 
 
 def test_rlhf_config_errors_name_the_problem():

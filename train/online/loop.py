@@ -75,6 +75,9 @@ from train.sac import Trainer, make_trainer, policy_params, run_pretrain, save_p
 _STALE_ARRAYS = ("reward_learned",)
 # Where a run keeps its final policy (a SAC run directory), and its final record.
 POLICY_DIR = "sac"
+# Where a run from a clone keeps the clone as it was before RL and any preference (a
+# SAC run directory): the control that says what the preferences and SAC added.
+CLONE_DIR = "clone"
 SUMMARY_FILE = "summary.json"
 
 
@@ -274,6 +277,8 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         log(f"online: cloned the guide offline: its rollouts' success "
             f"{pretrain_record['pretrain/rollout_success']} by round, the clone's own "
             f"{clone.success_rate:.2f} ({pretrain_record['time/pretrain_s']:.0f} s)")
+        save_policy_run(out / CLONE_DIR, env, trainer, state,
+                        {"command": "train.online", "stage": "offline clone, before RL"})
     data = _Labels()
     rounds: list[dict[str, Any]] = []
     epochs: list[dict[str, Any]] = []
