@@ -46,9 +46,13 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   case "$policies," in *,ours,*) ;; *) policies="$policies,ours";; esac
   policies="--policies=${policies#,}"
 fi
+# Warp's banner and kernel-load lines (and MJX's note that warp-lang is absent), not errors.
+WARP_NOISE='Failed to import (mujoco_)?warp|^Module .* load on device|^Warp [0-9.]+ initialized'
+WARP_NOISE+='|^ +(CUDA Toolkit|Devices:|"cpu"|"cuda:[0-9]+"|Kernel cache:|/root/.cache/warp)'
 start=$(date +%s)
 timeout ${PAPER_S:-540} python -m study.paper --preset=gpu --run_root=/tmp/runs --render=false \
-  $policies ${PAPER_ARGS:-} 2>&1 | grep -v -i warp | grep -v "^\[rlhf\]   epoch" | tail -70
+  $policies ${PAPER_ARGS:-} 2>&1 | grep --line-buffered -v -E "$WARP_NOISE" \
+  | grep --line-buffered -v "^\[rlhf\]   epoch" | tee "$OUT/paper.log" | tail -70
 echo "paper wall: $(( $(date +%s) - start )) s"
 cd /tmp/runs || exit 1
 tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos paper

@@ -111,7 +111,7 @@ while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && [ $(date +%s) -lt $deadlin
   sleep 5
 done
 tail -c 7000 $work/warp.log
-cp $work/warp.log $work/*.json $work/out/*.tgz $OUT/ 2>/dev/null
+cp $work/warp.log $work/*.json $work/out/*.tgz $work/out/paper.log $OUT/ 2>/dev/null
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
 ls -la $OUT
