@@ -12,9 +12,13 @@
 #      more of its flags, for both backends);
 #   2. once every piece is there: warp-lang reassembled (sha256 checked) and unpacked,
 #      then the same on Warp and on Warp with NOSLIP noslip iterations (warp.json);
+#   2b. the hand-coded and the learned reward through the env step on Warp
+#      (bench.env_throughput at LEARNED_BATCHES envs: env_learned_warp.json);
 #   3. if Warp stepped the env: SAC (bench.sac_sweep, SAC_RUNS, default the GPU preset)
 #      timed to 90% and 95% success on Warp, then on JAX (sweep_warp.json, sweep_jax.json;
-#      SAC_IMPLS="" skips it).
+#      SAC_IMPLS picks the backends).
+#   STAGES (default "jax warp learned sac") picks stages: STAGES=sac SAC_IMPLS=warp
+#   SAC_RUNS="..." runs a sweep on Warp alone.
 # WORK=paper: `make paper PRESET=gpu` on Warp (--env.impl=warp, contact capacity
 #   NACONMAX) through bench/gpu_paper.sh (no rendering: the report is rendered on a
 #   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
@@ -34,7 +38,9 @@ if [ "${1:-}" = --work ]; then
   start=$(date +%s)
   stage() { echo "== $1 at $(( $(date +%s) - start )) s"; }
   args="--batches=${BATCHES:-1024,4096,16384,65536} --scripted_episodes=${EPISODES:-1000} ${WARP_ARGS:-}"
-  if [ "${WORK:-bench}" = bench ]; then
+  STAGES=" ${STAGES:-jax warp learned sac} "
+  has() { [ "${WORK:-bench}" = bench ] && [[ "$STAGES" == *" $1 "* ]]; }
+  if has jax; then
     stage "1: JAX backend"
     timeout ${JAX_S:-600} python -m bench.warp_physics --impls=jax $args \
       --out=$work/warp_jax.json 2>&1 | grep --line-buffered -v -i "import warp\|import mujoco_warp"
@@ -65,15 +71,27 @@ if [ "${1:-}" = --work ]; then
     touch $work/DONE
     exit 0
   fi
-  stage "2: Warp backend"
-  timeout ${WARP_S:-900} python -m bench.warp_physics --impls=warp --noslip=${NOSLIP:-10} $args \
-    --out=$work/warp.json 2>&1
-  if [ -n "${SAC_IMPLS-warp,jax}" ] && python - $work/warp.json <<'EOF'
+  if has warp; then
+    stage "2: Warp backend"
+    timeout ${WARP_S:-900} python -m bench.warp_physics --impls=warp --noslip=${NOSLIP:-10} \
+      $args --out=$work/warp.json 2>&1
+  fi
+  if has learned; then
+    # The learned reward fused into the step on Warp, beside the hand-coded one; one
+    # env config serves every batch, so its contact capacity is the largest batch's.
+    lb=${LEARNED_BATCHES:-16384,65536}
+    stage "2: hand-coded and learned reward on Warp at $lb envs"
+    timeout ${LEARNED_S:-400} python -m bench.env_throughput --batches=$lb --steps=50 \
+      --rewards=hand,learned --env.impl=warp \
+      --env.warp_naconmax=$(( 32 * $(echo $lb | tr , '\n' | sort -n | tail -1) )) \
+      --out=$work/env_learned_warp.json 2>&1
+  fi
+  if has sac && { ! has warp || python - $work/warp.json <<'EOF'
 import json, sys
 rows = json.load(open(sys.argv[1]))["rows"]
 sys.exit(0 if any(r["impl"] == "warp" and r.get("finite") for r in rows) else 1)
 EOF
-  then
+  }; then
     export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_sac   # cold: compilation is in the time
     for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
       stage "3: SAC on $impl"
@@ -83,7 +101,7 @@ EOF
         --out=$work/sweep_$impl.json 2>&1 | grep --line-buffered -v -i "import warp"
     done
   else
-    stage "3: skipped (no finite Warp throughput row, or SAC_IMPLS empty)"
+    stage "3: no SAC (not in STAGES, or Warp stepped no env)"
   fi
   stage "all done"
   touch $work/DONE
