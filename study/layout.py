@@ -40,6 +40,8 @@ RESULTS_FILE = "results.json"
 TIMING_FILE = "timing.json"
 REPORT_MD = "report.md"
 REPORT_HTML = "report.html"
+# The clone online_clone starts from, assessed as it was before RL (no preferences).
+CLONE = "clone"
 
 # One RLHF run (each round of a multi-round run in round<r>/)
 RLHF_CONFIG_FILE = "rlhf_config.json"

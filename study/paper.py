@@ -64,8 +64,6 @@ TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_sm
 # demonstrations (PaperConfig.online_clone).
 ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement",
           "online_clone": "disagreement"}
-# The clone online_clone starts from, assessed as it was before RL (no preferences).
-CLONE = "clone"
 # How each policy is made: (pairs field of PaperConfig or None, study.rlhf variant,
 # fine-tunes the baseline).
 RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
@@ -510,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     budget = cfg.budget_runs() + tuple(n for n in earlier if n not in cfg.budget_runs())
     runs = {name: root / name for name in (*TRAIN_ORDER, *pool_runs, *budget)}
     # online_clone's clone before RL and preferences, assessed beside it as a control.
-    runs[CLONE] = root / "online_clone" / CLONE_DIR
+    runs[layout.CLONE] = root / "online_clone" / CLONE_DIR
     wanted = cfg.policy_list
     from eval.assess import AssessConfig, Assessor
 
@@ -556,8 +554,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 if not from_baseline and (trainer is None or fits(t, cfg, cfg.rlhf_sac)):
                     trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
-            if name == "online_clone" and runs[CLONE].exists():
-                assess(assessor, {CLONE: runs[CLONE]}, root)
+            if name == "online_clone" and runs[layout.CLONE].exists():
+                assess(assessor, {layout.CLONE: runs[layout.CLONE]}, root)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {
         name: final for name, final in finals.items()

@@ -38,7 +38,7 @@ POLICY_LABELS = {
     "online_disagreement": "Online RLHF, pairs chosen by the ensemble's disagreement",
     "online_clone": "Online RLHF from an offline clone of the scripted controller, its "
                     "demonstrations kept (disagreement pairs)",
-    "clone": "The offline clone of the scripted controller alone, before RL and "
+    layout.CLONE: "The offline clone of the scripted controller alone, before RL and "
              "preferences (online_clone's start)",
 }
 
@@ -216,7 +216,8 @@ def table_iii(results: dict[str, Any], names: Sequence[str] | None = None
 def table_iii_order(results: dict[str, Any]) -> list[str]:
     """Table III's rows: the references, then each family by the labels it used (equal
     budgets line up), then the re-runs against other pools."""
-    head = [n for n in ("baseline", "scripted", "oracle", "oracle_ft", "clone") if n in results]
+    head = [n for n in ("baseline", "scripted", "oracle", "oracle_ft", layout.CLONE)
+            if n in results]
     body = []
     for family in layout.BUDGET_FAMILIES:
         members = [n for n in results if layout.family_of(n) == family]

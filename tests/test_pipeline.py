@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from common import cli
-from study import paper, rlhf, tables
+from study import layout, paper, rlhf, tables
 
 TOY = [
     "--env.episode_length=80", "--small_pairs=6", "--large_pairs=10", "--eval_episodes=16",
@@ -357,9 +357,9 @@ def test_online_clone_runs_online_from_the_clone(preset, tmp_path):
     assert plain.sac.pretrain_updates == 0 and plain.query_deterministic == 0
     assert tables.policy_label("online_clone_p150").endswith("300 preferences")
     assert tables.table_iii_order({"online_clone_p50": {"labels_used": 50}, "baseline": {},
-                                   "online_clone": {"labels_used": 500}, paper.CLONE: {}}) == [
-        "baseline", paper.CLONE, "online_clone_p50", "online_clone"]
-    assert "before RL" in tables.policy_label(paper.CLONE)
+                                   "online_clone": {"labels_used": 500}, layout.CLONE: {}}) == [
+        "baseline", layout.CLONE, "online_clone_p50", "online_clone"]
+    assert "before RL" in tables.policy_label(layout.CLONE)
 
 
 def test_rlhf_config_errors_name_the_problem():
