@@ -52,14 +52,19 @@ WARP_NOISE+='|^ +(CUDA Toolkit|Devices:|"cpu"|"cuda:[0-9]+"|Kernel cache:|/root/
 start=$(date +%s)
 timeout ${PAPER_S:-540} python -m study.paper --preset=gpu --run_root=/tmp/runs --render=false \
   $policies ${PAPER_ARGS:-} 2>&1 | grep --line-buffered -v -E "$WARP_NOISE" \
-  | grep --line-buffered -v "^\[rlhf\]   epoch" | tee "$OUT/paper.log" | tail -70
-echo "paper wall: $(( $(date +%s) - start )) s"
+  | grep --line-buffered -v "^\[rlhf\]   epoch" | tee -a "$OUT/paper.log" | tail -70
+rc=${PIPESTATUS[0]}  # the study's own (124: its time limit), not tail's
+echo "paper wall: $(( $(date +%s) - start )) s, exit status $rc"
 cd /tmp/runs || exit 1
-tar czf $OUT/paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos paper
+# Archives are written under a temporary name and moved: whoever copies $OUT while this
+# runs (bench/gpu_warp.sh) never takes a half-written one.
+tar czf $OUT/.paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos \
+  paper && mv $OUT/.paper_gpu.tgz $OUT/paper_gpu.tgz
 # One archive for every finished run's state: $OUT brings back at most 8 files.
 runs=""
-for run in paper/baseline paper/*/sac paper/*/round*/sac; do
+for run in paper/baseline paper/*/sac paper/*/round*/sac paper/*/clone; do
   [ -d "$run/checkpoints" ] && runs="$runs $run/checkpoints $run/config.json"
 done
-[ -n "$runs" ] && tar czf "$OUT/state.tgz" $runs
+[ -n "$runs" ] && tar czf "$OUT/.state.tgz" $runs && mv "$OUT/.state.tgz" "$OUT/state.tgz"
 ls -la $OUT
+exit $rc

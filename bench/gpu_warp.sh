@@ -24,8 +24,10 @@
 #   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
 #   timed apart), then the rest into the same run root; PAPER_ARGS go to both. A call
 #   brings back the paper_gpu.tgz and state.tgz of the last of the two that ended.
-# $OUT gets warp.log and the JSON written so far; DONE when all stages ended, FAILED
-# (with the reason) when one could not start.
+# The work takes its settings (WORK, STAGES and the rest) from the call that starts it.
+# $OUT gets warp.log and the JSON written so far (WORK=paper: also paper_live.tgz, the
+# study's records as they stand); DONE when all stages ended, FAILED (with the reason)
+# when warp-lang's pieces did not match, a paper stage failed, or the work died.
 set -u -o pipefail
 work=/tmp/warpwork
 if [ "${1:-}" = --work ]; then
@@ -46,7 +48,8 @@ if [ "${1:-}" = --work ]; then
       --out=$work/warp_jax.json 2>&1 | grep --line-buffered -v -i "import warp\|import mujoco_warp"
   fi
   stage "2: waiting for warp-lang's pieces"
-  until [ -f $work/parts/part_ab ] && [ -f $work/parts/part_ac ] && [ -f $work/parts/SHA256 ]; do
+  until [ -f $work/parts/part_aa ] && [ -f $work/parts/part_ab ] && [ -f $work/parts/part_ac ] \
+        && [ -f $work/parts/SHA256 ]; do
     sleep 5
   done
   cat $work/parts/part_a? > /tmp/warp_min.tar.xz
@@ -95,7 +98,8 @@ EOF
     export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_sac   # cold: compilation is in the time
     for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
       stage "3: SAC on $impl"
-      timeout $(( ${SAC_BUDGET_S:-300} + 60 )) python -m bench.sac_sweep --env_impl=$impl \
+      n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
+      timeout $(( (${SAC_BUDGET_S:-300} + 60) * n_runs )) python -m bench.sac_sweep --env_impl=$impl \
         --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
         --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
         --out=$work/sweep_$impl.json 2>&1 | grep --line-buffered -v -i "import warp"
@@ -109,6 +113,12 @@ EOF
 fi
 
 : "${OUT:?run this on the device machine, where \$OUT is set}"
+t0=$(date +%s)
+# A second job on the same warm machine: RESTART=1 on its first call ends the last one
+# and clears its files (otherwise a call joins the job already there).
+if [ -n "${RESTART:-}" ] && [ -f $work/pid ]; then
+  kill -- -"$(cat $work/pid)" 2>/dev/null; rm -rf $work /tmp/runs
+fi
 mkdir -p $work/parts
 for f in .warp/part_aa .warp/part_ab .warp/part_ac .warp/SHA256; do
   # Copied whole, then renamed: the work never reads a piece half-written.
@@ -121,15 +131,23 @@ if [ ! -f $work/started ]; then
     || { tail -5 /tmp/pip.log; exit 1; }
   rm -rf /tmp/warp_repo && mkdir /tmp/warp_repo && cp -r $(ls -A | grep -v '^\.warp$') /tmp/warp_repo/
   setsid nohup bash /tmp/warp_repo/bench/gpu_warp.sh --work > $work/warp.log 2>&1 < /dev/null &
+  echo $! > $work/pid
   touch $work/started
-  echo "started the work in its own session"
+  echo "started the work in its own session (its settings are this call's)"
 fi
-deadline=$(( $(date +%s) + ${WAIT_S:-540} ))
-while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && [ $(date +%s) -lt $deadline ]; do
+alive() { kill -0 "$(cat $work/pid)" 2>/dev/null; }
+deadline=$(( t0 + ${WAIT_S:-540} ))
+while [ ! -f $work/DONE ] && [ ! -f $work/FAILED ] && alive && [ $(date +%s) -lt $deadline ]; do
   sleep 5
 done
+[ -f $work/DONE ] || [ -f $work/FAILED ] || alive || echo "the work ended without DONE or FAILED" \
+  "(killed?): its log follows" > $work/FAILED
 tail -c 7000 $work/warp.log
 cp $work/warp.log $work/*.json $work/out/*.tgz $work/out/paper.log $OUT/ 2>/dev/null
+# The study's records as they are now (a stage cut by the machine's going back writes
+# no archive of its own).
+[ -d /tmp/runs/paper ] && tar czf $OUT/paper_live.tgz -C /tmp/runs --exclude=checkpoints \
+  --exclude=trajectories.npz --exclude=videos paper 2>/dev/null
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
 ls -la $OUT

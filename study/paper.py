@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -538,6 +539,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             todo.append((p, base, "", pairs))
         for name, recipe, pool, pairs in todo:
             if recipe in ONLINE:
+                if name == "online_clone" and not layout.is_done(root / name):
+                    # A new online_clone makes a new clone: its old assessment goes.
+                    shutil.rmtree(layout.assessment(root, layout.CLONE), ignore_errors=True)
                 run_online(cfg, root, name, programs)
             else:
                 # Every run (the oracle's too: a learned reward blended to zero, gold
@@ -554,7 +558,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 if not from_baseline and (trainer is None or fits(t, cfg, cfg.rlhf_sac)):
                     trainer = t
             assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
-            if name == "online_clone" and runs[layout.CLONE].exists():
+            if name == "online_clone" and (runs[layout.CLONE] / rd.CHECKPOINT_DIR).exists():
                 assess(assessor, {layout.CLONE: runs[layout.CLONE]}, root)
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {

@@ -272,15 +272,22 @@ def test_memory_estimate_counts_the_stored_reward_inputs(online):
 def test_a_run_from_the_clone_keeps_the_clone_as_a_policy_run(tmp_path):
     """A run from an offline clone saves the clone as it was before RL and preferences
     (the study assesses it beside online_clone: what SAC and the labels added)."""
-    from train.sac import load_policy
+    from train.sac import load_policy, policy_params
 
     cfg = oc.from_clone(dataclasses.replace(oc.tiny(), out=str(tmp_path / "run"),
                                             label_budget=4, pairs_per_round=4),
                         pretrain_updates=20, pretrain_episodes=4)
     res = ol.run_online(cfg, log=lambda m: None)
-    _, clone, clone_cfg = load_policy(res.out / ol.CLONE_DIR)
+    _, clone, _ = load_policy(res.out / ol.CLONE_DIR)
     _, final, _ = load_policy(res.out / ol.POLICY_DIR)
-    assert clone_cfg.pretrain_updates == 20
-    assert "pretrain/eval" in res.summary
-    leaves = zip(jax.tree.leaves(clone), jax.tree.leaves(final), strict=True)
-    assert not all(np.array_equal(a, b) for a, b in leaves)  # SAC went on from the clone
+    # The run's own start (its init program, its seed), before pretraining.
+    key = jax.random.PRNGKey(cfg.sac_config().seed)
+    init_fn, _ = res.trainer.compiled("init", key, res.reward_params)
+    start = policy_params(init_fn(key, res.reward_params))
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(
+            jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+    assert not same(clone, start)  # saved after pretraining, not before
+    assert not same(clone, final)  # and SAC went on from it
