@@ -3,8 +3,11 @@
 # wall-clock cap (PAPER_S seconds). What comes back in $OUT:
 #   paper_gpu.tgz     the run directory less checkpoints, datasets' trajectory arrays
 #                     and videos: enough for the report;
-#   state.tgz         every finished run's latest checkpoint, so a later call on a fresh
-#                     machine can go on (ours fine-tunes the baseline's).
+#   state.tgz         the checkpoints a later call on a fresh machine needs to go on:
+#                     the baseline's (the fine-tunes start from it) and online_clone's
+#                     clone (assessed after it). Finished runs need only their records,
+#                     and a GPU-preset checkpoint is about 7 MiB: every run's would pass
+#                     the 16 MiB a returned file may have.
 # A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
 # carry it, and call again: the run root is rebuilt from them and what is left is
 # trained (leave --policies out of PAPER_ARGS; the script works it out). Then, on a CPU
@@ -60,9 +63,9 @@ cd /tmp/runs || exit 1
 # runs (bench/gpu_warp.sh) never takes a half-written one.
 tar czf $OUT/.paper_gpu.tgz --exclude=checkpoints --exclude=trajectories.npz --exclude=videos \
   paper && mv $OUT/.paper_gpu.tgz $OUT/paper_gpu.tgz
-# One archive for every finished run's state: $OUT brings back at most 8 files.
+# One archive for the state later calls need: $OUT brings back at most 8 files.
 runs=""
-for run in paper/baseline paper/*/sac paper/*/round*/sac paper/*/clone; do
+for run in paper/baseline paper/online_clone/clone; do
   [ -d "$run/checkpoints" ] && runs="$runs $run/checkpoints $run/config.json"
 done
 [ -n "$runs" ] && tar czf "$OUT/.state.tgz" $runs && mv "$OUT/.state.tgz" "$OUT/state.tgz"

@@ -291,3 +291,10 @@ def test_a_run_from_the_clone_keeps_the_clone_as_a_policy_run(tmp_path):
 
     assert not same(clone, start)  # saved after pretraining, not before
     assert not same(clone, final)  # and SAC went on from it
+
+    def holds_demos(run):  # orbax's tree metadata names every saved leaf
+        meta = (run / "checkpoints").glob("*/train/_METADATA")
+        return any("demos" in f.read_text() for f in meta)
+
+    # The clone is kept without the demonstrations (the final policy's run keeps them).
+    assert holds_demos(res.out / ol.POLICY_DIR) and not holds_demos(res.out / ol.CLONE_DIR)

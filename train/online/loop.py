@@ -277,7 +277,9 @@ def run_online(cfg: OnlineConfig, log: Callable[[str], None] = print,
         log(f"online: cloned the guide offline: its rollouts' success "
             f"{pretrain_record['pretrain/rollout_success']} by round, the clone's own "
             f"{clone.success_rate:.2f} ({pretrain_record['time/pretrain_s']:.0f} s)")
-        save_policy_run(out / CLONE_DIR, env, trainer, state,
+        # Without its demonstrations (tens of MB at GPU sizes): assessing needs the policy.
+        no_demos = state.replace(demos=tuple(x[:1] for x in state.demos))
+        save_policy_run(out / CLONE_DIR, env, trainer, no_demos,
                         {"command": "train.online", "stage": "offline clone, before RL"})
     data = _Labels()
     rounds: list[dict[str, Any]] = []
