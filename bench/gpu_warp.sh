@@ -23,10 +23,11 @@
 #   NACONMAX) through bench/gpu_paper.sh (no rendering: the report is rendered on a
 #   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
 #   timed apart), then the rest into the same run root; PAPER_ARGS go to both. A call
-#   brings back the paper_gpu.tgz and state.tgz of the last of the two that ended.
+#   brings back paper_gpu.tgz, the study's records as they stand, and the state.tgz of
+#   the last stage that ended (see bench/gpu_paper.sh for carrying both over).
 # The work takes its settings (WORK, STAGES and the rest) from the call that starts it.
-# $OUT gets warp.log and the JSON written so far (WORK=paper: also paper_live.tgz, the
-# study's records as they stand); DONE when all stages ended, FAILED (with the reason)
+# $OUT gets warp.log and the JSON written so far (WORK=paper: the archives above);
+# DONE when all stages ended, FAILED (with the reason)
 # when warp-lang's pieces did not match, a paper stage failed, or the work died.
 set -u -o pipefail
 work=/tmp/warpwork
@@ -143,10 +144,10 @@ done
 [ -f $work/DONE ] || [ -f $work/FAILED ] || alive || echo "the work ended without DONE or FAILED" \
   "(killed?): its log follows" > $work/FAILED
 tail -c 7000 $work/warp.log
-cp $work/warp.log $work/*.json $work/out/*.tgz $work/out/paper.log $OUT/ 2>/dev/null
-# The study's records as they are now (a stage cut by the machine's going back writes
-# no archive of its own).
-[ -d /tmp/runs/paper ] && tar czf $OUT/paper_live.tgz -C /tmp/runs --exclude=checkpoints \
+cp $work/warp.log $work/*.json $work/out/state.tgz $work/out/paper.log $OUT/ 2>/dev/null
+# The study's records as they are now, in gpu_paper.sh's layout (its own archive is
+# written only when a stage ends, and a stage cut by the machine's going back writes none).
+[ -d /tmp/runs/paper ] && tar czf $OUT/paper_gpu.tgz -C /tmp/runs --exclude=checkpoints \
   --exclude=trajectories.npz --exclude=videos paper 2>/dev/null
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE

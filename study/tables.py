@@ -39,7 +39,7 @@ POLICY_LABELS = {
     "online_clone": "Online RLHF from an offline clone of the scripted controller, its "
                     "demonstrations kept (disagreement pairs)",
     layout.CLONE: "The offline clone of the scripted controller alone, before RL and "
-             "preferences (online_clone's start)",
+                  "preferences (online_clone's start)",
 }
 
 
