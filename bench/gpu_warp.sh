@@ -19,7 +19,8 @@
 #      SAC_IMPLS picks the backends).
 #   STAGES (default "jax warp learned sac") picks stages: STAGES=sac SAC_IMPLS=warp
 #   SAC_RUNS="..." runs a sweep on Warp alone.
-# WORK=paper: `make paper PRESET=gpu` on Warp (--env.impl=warp, contact capacity
+# WORK=paper (STAGES default "paper"; e.g. STAGES="warp learned paper" checks the env on
+#   Warp first): `make paper PRESET=gpu` on Warp (--env.impl=warp, contact capacity
 #   NACONMAX) through bench/gpu_paper.sh (no rendering: the report is rendered on a
 #   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
 #   timed apart), then the rest into the same run root; PAPER_ARGS go to both. A call
@@ -41,8 +42,9 @@ if [ "${1:-}" = --work ]; then
   start=$(date +%s)
   stage() { echo "== $1 at $(( $(date +%s) - start )) s"; }
   args="--batches=${BATCHES:-1024,4096,16384,65536} --scripted_episodes=${EPISODES:-1000} ${WARP_ARGS:-}"
-  STAGES=" ${STAGES:-jax warp learned sac} "
-  has() { [ "${WORK:-bench}" = bench ] && [[ "$STAGES" == *" $1 "* ]]; }
+  if [ "${WORK:-bench}" = paper ]; then STAGES=" ${STAGES:-paper} "; else
+    STAGES=" ${STAGES:-jax warp learned sac} "; fi
+  has() { [[ "$STAGES" == *" $1 "* ]]; }
   if has jax; then
     stage "1: JAX backend"
     timeout ${JAX_S:-600} python -m bench.warp_physics --impls=jax $args \
@@ -59,22 +61,6 @@ if [ "${1:-}" = --work ]; then
   fi
   tar xJf /tmp/warp_min.tar.xz -C /tmp/site && rm /tmp/warp_min.tar.xz
   python -c "import warp as wp; wp.init(); print('warp', wp.__version__, wp.get_cuda_devices())"
-  if [ "${WORK:-bench}" = paper ]; then
-    # bench/gpu_paper.sh runs the study (one implementation of its run root, what it
-    # keeps and what it brings back); its output goes to $work/out, which calls copy.
-    mkdir -p $work/out
-    warp="--env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
-    stage "paper: Tables I-II (${TABLES_1_2:=baseline,rlhf_large,rlhf_small,ours})"
-    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} \
-      PAPER_ARGS="$warp --policies=$TABLES_1_2 ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
-      || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
-    stage "paper: the rest"
-    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} PAPER_ARGS="$warp ${PAPER_ARGS:-}" \
-      bash bench/gpu_paper.sh || { echo "the study failed" > $work/FAILED; exit 1; }
-    stage "all done"
-    touch $work/DONE
-    exit 0
-  fi
   if has warp; then
     stage "2: Warp backend"
     timeout ${WARP_S:-900} python -m bench.warp_physics --impls=warp --noslip=${NOSLIP:-10} \
@@ -89,6 +75,22 @@ if [ "${1:-}" = --work ]; then
       --rewards=hand,learned --env.impl=warp \
       --env.warp_naconmax=$(( 32 * $(echo $lb | tr , '\n' | sort -n | tail -1) )) \
       --out=$work/env_learned_warp.json 2>&1
+  fi
+  if has paper; then
+    # bench/gpu_paper.sh runs the study (one implementation of its run root, what it
+    # keeps and what it brings back); its output goes to $work/out, which calls copy.
+    mkdir -p $work/out
+    warp="--env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
+    stage "paper: Tables I-II (${TABLES_1_2:=baseline,rlhf_large,rlhf_small,ours})"
+    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} \
+      PAPER_ARGS="$warp --policies=$TABLES_1_2 ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
+      || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
+    stage "paper: the rest"
+    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} PAPER_ARGS="$warp ${PAPER_ARGS:-}" \
+      bash bench/gpu_paper.sh || { echo "the study failed" > $work/FAILED; exit 1; }
+    stage "all done"
+    touch $work/DONE
+    exit 0
   fi
   if has sac && { ! has warp || python - $work/warp.json <<'EOF'
 import json, sys

@@ -10,8 +10,9 @@ for both), applied to MJX and C alike, to see what a cheaper physics gives up.
 Tables:
 - held: the cup lifted in the closed gripper for ``hold_s`` seconds under each named
   full-speed motion (mjx_stretch.fidelity.MOTIONS): worst sag in the grip over the
-  seeds, seeds that sagged more than 5 mm, seeds still holding at the end; the same
-  servo targets replayed in C.
+  seeds, seeds that sagged more than 5 mm, how far the cup moved in the grip (the
+  wrist's frame) at worst, seeds still holding at the end; the same servo targets (and
+  grasp lock) replayed in C.
 - sliding: cups launched at 0.1-0.5 m/s: energy gain (the most the cup's energy ever
   exceeds its start), hop height, tipped, distance slid, against C at high accuracy
   (2 ms, 50 iterations).
@@ -52,9 +53,13 @@ def held(env: CupPlacementEnv, seeds: int, hold_s: float) -> list[dict]:
         rows.append({"motion": name, "worst_sag_mm": float(sag.min()),
                      "median_sag_mm": float(np.median(sag)),
                      "seeds_over_5mm": int((sag < -5).sum()),
+                     "worst_moved_in_grip_mm": float(F.moved_in_grip_mm(env, run.qpos,
+                                                                        settle).max()),
                      "holding_at_end": int(run.grasped[:, -1].sum()),
                      "c_worst_sag_mm": float(sag_c.min()),
-                     "c_seeds_over_5mm": int((sag_c < -5).sum())})
+                     "c_seeds_over_5mm": int((sag_c < -5).sum()),
+                     "c_worst_moved_in_grip_mm": float(F.moved_in_grip_mm(env, qc,
+                                                                          settle).max())})
     return rows
 
 

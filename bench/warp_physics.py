@@ -13,6 +13,8 @@ far the cups end from where the JAX backend leaves them, and a cup held in the
 closed gripper through standing, turning in place and turning the wrist (`held`:
 slip from the grasp point, grips still holding).  ``--noslip=N`` adds a Warp row with
 ``opt.noslip_iterations=N`` (see below): whether noslip keeps the cup in a turn.
+``--lock_off=true`` adds a throughput row per backend with the grasp lock never
+engaging (mjx_stretch/MODEL.md): what the lock costs.
 
 What MJX 3.17's Warp code (mujoco/mjx/warp/, third_party/mujoco_warp/) says about
 this model (mjx_stretch/assets/stretch_cup.xml):
@@ -78,6 +80,9 @@ class WarpBenchConfig:
     scripted_episodes: int = 1000  # episodes of the scripted controller per backend (0: off)
     noslip: int = 0  # > 0: also a Warp row with opt.noslip_iterations = this
     noslip_batches: tuple[int, ...] = (16384,)  # throughput batches of the noslip row
+    # Also a row per backend with the grasp lock never engaging (the model without its
+    # cost: the lock's weld adds constraint rows only while it holds), at noslip_batches.
+    lock_off: bool = False
     held_seeds: int = 64  # held-cup scenario: grips per motion (0: off)
     held_s: float = 10.0  # seconds of each motion after the grip settles
     held_motions: tuple[str, ...] = ("still", "turn", "wrist")  # mjx_stretch.fidelity.MOTIONS
@@ -90,10 +95,13 @@ class WarpBenchConfig:
 PRESETS = {"default": WarpBenchConfig}
 
 
-def make_env(impl: str, batch: int, bench: WarpBenchConfig, noslip: int = 0) -> CupPlacementEnv:
+def make_env(impl: str, batch: int, bench: WarpBenchConfig, noslip: int = 0,
+             lock: bool = True) -> CupPlacementEnv:
     cfg = EnvConfig(impl=impl, warp_naconmax=batch * bench.naconmax_per_env if impl == "warp"
                     else 0, warp_njmax=bench.njmax if impl == "warp" else 0)
     env = CupPlacementEnv(cfg)
+    if not lock:
+        env._grasp_lock = lambda data, targets: data  # bench-only: the lock never engages
     if noslip:
         # Bench-only: the env has no noslip option because its JAX backend ignores it.
         env.mj_model.opt.noslip_iterations = noslip
@@ -321,6 +329,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
               f"{np.quantile(d, 0.9) * 1000:.1f} mm (p90) from where JAX leaves them",
               flush=True)
     save()
+    if bench.lock_off:
+        for impl in bench.impls:
+            for b in bench.noslip_batches:
+                r = time_steps(make_env(impl, b, bench, lock=False), impl, b, bench.steps,
+                               bench.seed)
+                rows.append({"impl": f"{impl}+lock_off", **r})
+                print(f"# {impl}, lock off, batch {b:,}: {r['control_steps_per_s']:,.0f} "
+                      "control steps/s", flush=True)
+                save()
     return result
 
 

@@ -74,6 +74,9 @@ USERDATA: dict[str, tuple[int, int]] = {
     "start_cup_pos": (2 * _A, 3),
     "start_gripper_pos": (2 * _A + 3, 3),
     "gripper_hist": (2 * _A + 6, 6),  # gripper at steps t-2 and t-1
+    # The grasp lock's weld pose: the cup's position and orientation in the wrist's
+    # frame when the grip closed on it (`CupPlacementEnv._grasp_lock`).
+    "lock_pose": (2 * _A + 12, 7),
 }
 USERDATA_SIZE = sum(n for _, n in USERDATA.values())
 
@@ -245,6 +248,16 @@ class Physics:
     integrate: Callable[[mjx.Data, jax.Array, jax.Array], mjx.Data]
 
 
+LOCK = "grasp_lock"  # the weld equality of the grasp lock (assets/stretch_cup.xml)
+
+
+def with_lock_pose(model: mjx.Model, lock_eq: int, pose: jax.Array) -> mjx.Model:
+    """``model`` with the grasp lock's weld holding the cup at ``pose`` (position and
+    quaternion in the wrist's frame). MuJoCo keeps a weld's relative pose in the model
+    (``eq_data[3:10]``); each env's lock has its own, so the step sets it per env."""
+    return model.replace(eq_data=model.eq_data.at[lock_eq, 3:10].set(pose))
+
+
 def make_physics(mj_model: mujoco.MjModel, config: EnvConfig) -> Physics:
     """`Physics` of ``mj_model`` on this process's own device (under jax.distributed,
     jax.devices()[0] may belong to another host, and a closed-over array there cannot
@@ -260,13 +273,16 @@ def make_physics(mj_model: mujoco.MjModel, config: EnvConfig) -> Physics:
         model = model.tree_replace(
             {"opt._impl.warn_overflow": int(model.opt._impl.warn_overflow) & ~int(caps)})
     n = config.n_substeps
+    lock_eq = mj_model.equality(LOCK).id
 
     def integrate(data: mjx.Data, start: jax.Array, end: jax.Array) -> mjx.Data:
+        m = with_lock_pose(model, lock_eq, _ud(data.userdata, "lock_pose"))
+
         def substep(i: jax.Array, d: mjx.Data) -> mjx.Data:
             # Servo targets move smoothly through the control step, as a motion profile
             # would: a target that jumps every 0.1 s shakes whatever the gripper holds.
             ctrl = start + (end - start) * ((i + 1) / n)
-            return mjx.step(model, d.replace(ctrl=ctrl))
+            return mjx.step(m, d.replace(ctrl=ctrl))
 
         return jax.lax.fori_loop(0, n, substep, data)
 
@@ -328,6 +344,12 @@ class CupPlacementEnv(Env):
         self._touch_adr = tuple(
             tuple(int(m.sensor_adr[m.sensor(f"touch_{g}").id]) for g in pads) for pads in PADS)
         self._mast_x = float(m.body("lift").pos[0])  # the arm's line in the base frame
+        self._lock_eq = m.equality(LOCK).id
+        if (m.eq_type[self._lock_eq] != mujoco.mjtEq.mjEQ_WELD
+                or m.eq_obj1id[self._lock_eq] != self._gripper_body
+                or m.eq_obj2id[self._lock_eq] != self._cup_body):
+            raise ValueError(f"{ASSET}: equality {LOCK!r} must weld body1 'wrist' to "
+                             "body2 'cup'")
         self._lead_cap = self._target_lead_caps()
 
     def _target_lead_caps(self) -> jax.Array:
@@ -427,7 +449,7 @@ class CupPlacementEnv(Env):
         feats = self._physics_features(data)
         metrics = self._metrics(
             feats, jp.zeros(()), {k: jp.zeros(()) for k in self._reward_term_names()},
-            jp.zeros(()), jp.zeros(()))
+            jp.zeros(()), jp.zeros(()), jp.zeros(()))
         info = {}
         if self.record_reward_inputs:  # zeros: no step yet (the structure a step returns)
             info[REWARD_INPUTS] = {"ctx": dummy_context(OBS_SIZE, self.action_size),
@@ -446,8 +468,10 @@ class CupPlacementEnv(Env):
         invalid = ~jp.all(jp.isfinite(action))
         action = jp.clip(jp.where(invalid, 0.0, action), -1.0, 1.0)
         command = self._next_command(prev, action)
-        start = prev.replace(userdata=_set_ud(prev.userdata, command=command))
-        data = self._physics.integrate(start, prev.ctrl, self._next_targets(prev, command))
+        targets = self._next_targets(prev, command)
+        start = self._grasp_lock(prev.replace(
+            userdata=_set_ud(prev.userdata, command=command)), targets)
+        data = self._physics.integrate(start, prev.ctrl, targets)
         grip_before = prev.site_xpos[self._grasp_site]
         hist = _ud(prev.userdata, "gripper_hist").reshape(2, 3)
         data = data.replace(userdata=_set_ud(
@@ -477,7 +501,8 @@ class CupPlacementEnv(Env):
         done = jp.maximum(state.done, unstable_f)
         # Keep keys a wrapper added (brax's evaluator adds 'reward'), update ours.
         metrics = {**state.metrics, **self._metrics(
-            feats, unstable_f, terms, reward, invalid.astype(jp.float32))}
+            feats, unstable_f, terms, reward, invalid.astype(jp.float32),
+            self.grasp_locked(data))}
         info = state.info
         if self.record_reward_inputs:
             info = {**info, REWARD_INPUTS: {"ctx": ctx, "unstable": unstable_f}}
@@ -562,17 +587,54 @@ class CupPlacementEnv(Env):
         lo, hi = self.mjx_model.actuator_ctrlrange[:, 0], self.mjx_model.actuator_ctrlrange[:, 1]
         return jp.clip(new, lo, hi)
 
+    def _grasp_lock(self, data: mjx.Data, targets: jax.Array) -> mjx.Data:
+        """Switch the grasp lock for the coming control step.
+
+        The lock holds while the gripper squeezes (its servo target inside the fingers)
+        and engages when it squeezes with both fingers on the cup; opening releases it.
+        On engaging, the weld takes the cup's pose in the wrist's frame as it is, so the
+        cup does not move; the pads' contacts still act, and the weld's forces act on
+        the robot like a grip's.
+        """
+        q_finger = data.qpos[self._qadr["finger_l"]]
+        squeezing = targets[self._act["gripper"]] < q_finger - 1e-3
+        was = data.eq_active[self._lock_eq]
+        lock = squeezing & (was | (self._touching(data) > 0))
+        w, c = self._gripper_body, self._cup_body
+        rel_pos = data.xmat[w].T @ (data.xpos[c] - data.xpos[w])
+        rel_quat = _quat_mul(_quat_conj(data.xquat[w]), data.xquat[c])
+        pose = jp.where(lock & ~was, jp.concatenate([rel_pos, rel_quat]),
+                        _ud(data.userdata, "lock_pose"))
+        return data.replace(eq_active=data.eq_active.at[self._lock_eq].set(lock),
+                            userdata=_set_ud(data.userdata, lock_pose=pose))
+
+    def grasp_locked(self, data: mjx.Data) -> jax.Array:
+        """Whether the grasp lock held the cup through the last control step (1/0)."""
+        return data.eq_active[self._lock_eq].astype(jp.float32)
+
+    def lock_pose(self, data: mjx.Data) -> jax.Array:
+        """The pose at which the grasp lock's weld holds the cup (wrist frame)."""
+        return _ud(data.userdata, "lock_pose")
+
     def _is_unstable(self, data: mjx.Data) -> jax.Array:
         finite = jp.all(jp.isfinite(data.qpos)) & jp.all(jp.isfinite(data.qvel))
+        # The base's heading winds up without bound as it turns (a hinge, not a blow-up).
+        q = data.qpos.at[self._qadr["base_yaw"]].set(0.0)
         bounded = (jp.max(jp.abs(data.qvel)) < self.config.max_qvel) & (
-            jp.max(jp.abs(data.qpos)) < self.config.max_abs_qpos)
+            jp.max(jp.abs(q)) < self.config.max_abs_qpos)
         return ~(finite & bounded)
 
-    def _grasped(self, data: mjx.Data) -> jax.Array:
+    def _touching(self, data: mjx.Data) -> jax.Array:
         """Both fingers touch the cup (MuJoCo contact sensors on the pads)."""
         touching = [jp.any(jp.stack([data.sensordata[i] > 0 for i in adrs])) for adrs in
                     self._touch_adr]
         return (touching[0] & touching[1]).astype(jp.float32)
+
+    def _grasped(self, data: mjx.Data) -> jax.Array:
+        """The gripper holds the cup: both fingers touch it, or the grasp lock holds it
+        (a locked cup stays in the squeezing grip even where one pad's contact flickers
+        with the mirrored finger's lag)."""
+        return jp.maximum(self._touching(data), self.grasp_locked(data))
 
     def _physics_features(self, data: mjx.Data) -> dict[str, jax.Array]:
         cfg = self.config
@@ -648,12 +710,13 @@ class CupPlacementEnv(Env):
 
     def _metrics(self, feats: dict[str, jax.Array], unstable: jax.Array,
                  terms: dict[str, jax.Array], reward: jax.Array,
-                 invalid_action: jax.Array) -> dict[str, jax.Array]:
+                 invalid_action: jax.Array, locked: jax.Array) -> dict[str, jax.Array]:
         cup_base_pos = cup_base(feats["cup_pos"], feats["cup_up"], self._cup_half_height)
         metrics = {f"reward/{k}": jp.asarray(v, jp.float32) for k, v in terms.items()}
         metrics.update(
             success=feats["success"],
             grasped=feats["grasped"],
+            grasp_locked=locked,
             cup_height=cup_base_pos[2],
             cup_upright=feats["cup_up"][2],
             cup_goal_dist=jp.linalg.norm(cup_base_pos[:2] - feats["goal_pos"][:2]),
@@ -661,6 +724,20 @@ class CupPlacementEnv(Env):
             invalid_action=invalid_action,
         )
         return metrics
+
+
+def _quat_conj(q: jax.Array) -> jax.Array:
+    return q * jp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product of quaternions (w, x, y, z), MuJoCo's convention."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def _rot2(yaw: jax.Array) -> jax.Array:

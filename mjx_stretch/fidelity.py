@@ -30,7 +30,7 @@ import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
 
-from mjx_stretch.env import ACTION_NAMES, CupPlacementEnv
+from mjx_stretch.env import ACTION_NAMES, LOCK, CupPlacementEnv
 
 # Named full-speed actions for the held-cup scenario (gripper always closing).
 MOTIONS: dict[str, tuple[float, ...]] = {
@@ -57,6 +57,10 @@ class Run:
     grasped: np.ndarray  # [B, T+1]
     unstable: np.ndarray  # [B, T]
     start: dict[str, np.ndarray]  # the start state, for the C replay
+    # The grasp lock through each control step (set at its start): on/off [B, T+1] and
+    # the weld's pose [B, T+1, 7]; index t+1 is the step from t to t+1.
+    locked: np.ndarray
+    lock_pose: np.ndarray
 
 
 def _with_state(env: CupPlacementEnv, state: State, qpos: jax.Array, qvel: jax.Array,
@@ -243,24 +247,25 @@ def rollout(env: CupPlacementEnv, starts: State, actions: jax.Array) -> Run:
     d = starts.pipeline_state
     start = {k: np.asarray(getattr(d, k)) for k in ("qpos", "qvel", "ctrl", "mocap_pos")}
     return Run(qpos=out["qpos"], qvel=out["qvel"], ctrl=out["ctrl"], grip_z=out["grip_z"],
-               grasped=out["grasped"], unstable=out["unstable"], start=start)
+               grasped=out["grasped"], unstable=out["unstable"], start=start,
+               locked=out["locked"], lock_pose=out["lock_pose"])
 
 
 @functools.lru_cache(maxsize=8)
 def _compiled_rollout(env: CupPlacementEnv) -> Callable[[State, jax.Array], dict]:
+    def record(s: State) -> dict[str, jax.Array]:
+        d = s.pipeline_state
+        return {"qpos": d.qpos, "qvel": d.qvel, "ctrl": d.ctrl,
+                "grip_z": d.site_xpos[env._grasp_site, 2], "grasped": s.metrics["grasped"],
+                "locked": env.grasp_locked(d), "lock_pose": env.lock_pose(d)}
+
     def one(s0: State, acts: jax.Array) -> dict[str, jax.Array]:
         def body(s: State, a: jax.Array) -> tuple[State, dict[str, jax.Array]]:
             s2 = env.step(s, a)
-            d = s2.pipeline_state
-            return s2, {"qpos": d.qpos, "qvel": d.qvel, "ctrl": d.ctrl,
-                        "grip_z": d.site_xpos[env._grasp_site, 2],
-                        "grasped": s2.metrics["grasped"], "unstable": s2.metrics["unstable"]}
+            return s2, {**record(s2), "unstable": s2.metrics["unstable"]}
 
         _, traj = jax.lax.scan(body, s0, acts)
-        d0 = s0.pipeline_state
-        first = {"qpos": d0.qpos, "qvel": d0.qvel, "ctrl": d0.ctrl,
-                 "grip_z": d0.site_xpos[env._grasp_site, 2],
-                 "grasped": s0.metrics["grasped"]}
+        first = record(s0)
         for k, v in first.items():
             traj[k] = jp.concatenate([v[None], traj[k]])
         return traj
@@ -273,14 +278,15 @@ def replay_in_c(env: CupPlacementEnv, run: Run, model: mujoco.MjModel | None = N
                 ) -> np.ndarray:
     """The same episodes in MuJoCo's C engine: qpos [B, T+1, nq].
 
-    Servo targets are replayed substep by substep exactly as the env ramps them, so
-    both engines see identical inputs.  ``configure`` may change the C model (more
-    solver iterations, a smaller step: the reference settings).
+    Servo targets are replayed substep by substep exactly as the env ramps them, and
+    the grasp lock as the env switched it, so both engines see identical inputs.
+    ``configure`` may change the C model (more solver iterations, a smaller step: the
+    reference settings).
     """
-    m = model if model is not None else env.mj_model
+    m = copy_model(model if model is not None else env.mj_model)
     if configure is not None:
-        m = copy_model(m)
         configure(m)
+    lock = env.mj_model.equality(LOCK).id
     n = round(env.config.control_dt / m.opt.timestep)
     batch, steps = run.ctrl.shape[0], run.ctrl.shape[1] - 1
     out = np.zeros((batch, steps + 1, m.nq))
@@ -293,6 +299,8 @@ def replay_in_c(env: CupPlacementEnv, run: Run, model: mujoco.MjModel | None = N
         out[b, 0] = d.qpos
         for t in range(steps):
             start, end = run.ctrl[b, t], run.ctrl[b, t + 1]
+            d.eq_active[lock] = bool(run.locked[b, t + 1])
+            m.eq_data[lock, 3:10] = run.lock_pose[b, t + 1]
             for i in range(n):
                 d.ctrl[:] = start + (end - start) * ((i + 1) / n)
                 mujoco.mj_step(m, d)
@@ -329,6 +337,29 @@ def sag_mm(env: CupPlacementEnv, run: Run, settle_steps: int) -> np.ndarray:
     """How far the cup sank in the grip after it settled, worst over time [B] (mm)."""
     rel = cup_pos(env, run.qpos)[..., 2] - run.grip_z
     return 1000.0 * (rel[:, settle_steps:] - rel[:, settle_steps:settle_steps + 1]).min(1)
+
+
+def cup_in_wrist(env: CupPlacementEnv, qpos: np.ndarray) -> np.ndarray:
+    """The cup's position in the wrist's frame [B, T, 3] (MJX or C qpos): what a grip
+    that holds keeps fixed through any motion of the robot."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    w, c = env._gripper_body, env._cup_body
+    out = np.zeros(qpos.shape[:2] + (3,))
+    for b in range(qpos.shape[0]):
+        for t in range(qpos.shape[1]):
+            d.qpos[:] = qpos[b, t]
+            mujoco.mj_kinematics(m, d)
+            out[b, t] = d.xmat[w].reshape(3, 3).T @ (d.xpos[c] - d.xpos[w])
+    return out
+
+
+def moved_in_grip_mm(env: CupPlacementEnv, qpos: np.ndarray, settle_steps: int
+                     ) -> np.ndarray:
+    """How far the cup moved in the grip after it settled, worst over time [B] (mm)."""
+    p = cup_in_wrist(env, qpos)
+    return 1000.0 * np.linalg.norm(p[:, settle_steps:] - p[:, settle_steps:settle_steps + 1],
+                                   axis=-1).max(1)
 
 
 def cup_energy(env: CupPlacementEnv, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:

@@ -232,6 +232,20 @@ def test_runaway_velocity_flagged(jit_reset, jit_step):
     assert float(out.metrics["unstable"]) == 1.0 and float(out.done) == 1.0
 
 
+def test_a_wound_up_heading_is_not_unstable(env, jit_reset, jit_step):
+    """The base's yaw hinge passes any bound while it turns (30 rad: 16 s of full-speed
+    turning); only a blow-up is unstable, and the same position far away is one."""
+    state = jit_reset(jax.random.PRNGKey(2))
+    d = state.pipeline_state
+    yaw = env._qadr["base_yaw"]
+    turned = d.replace(qpos=d.qpos.at[yaw].add(30.0), ctrl=d.ctrl.at[2].add(30.0))
+    assert float(jit_step(state.replace(pipeline_state=turned), jp.zeros(6)).metrics[
+        "unstable"]) == 0.0
+    far = d.replace(qpos=d.qpos.at[env._qadr["base_x"]].set(30.0))
+    assert float(jit_step(state.replace(pipeline_state=far), jp.zeros(6)).metrics[
+        "unstable"]) == 1.0
+
+
 def test_composes_with_brax_training_wrappers(env):
     wrapped = brax_training.wrap(env, episode_length=3)
 

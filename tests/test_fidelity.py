@@ -54,29 +54,41 @@ def test_free_space_motion_matches_c(env):
     assert not run.unstable.any()
 
 
-@pytest.mark.parametrize("motion", ["still", "drive", "lift", "arm"])
+@pytest.mark.parametrize("motion", ["still", "drive", "turn", "lift", "arm", "wrist"])
 def test_held_cup_does_not_sag(env, held_starts, motion):
-    """Closed gripper: the lifted cup sinks at most 3 mm in 2 s, in MJX and in C."""
+    """Closed gripper: the lifted cup sinks at most 3 mm in 2 s and stays in the grip,
+    turning in place at full speed too, in MJX and in C (grasp lock replayed)."""
     settle = 10
     run = F.rollout(env, held_starts, _hold(motion, settle))
     assert (F.sag_mm(env, run, settle) > -3.0).all()
-    assert run.grasped[:, -1].all()
+    assert run.grasped[:, -1].all() and run.locked[:, settle:].all()
     qc = F.replay_in_c(env, run)
     rel_c = F.cup_pos(env, qc)[..., 2] - run.grip_z
     sag_c = 1000 * (rel_c[:, settle:] - rel_c[:, settle:settle + 1]).min(1)
     assert (sag_c > -3.0).all()
+    # The cup stays where the grip took it: no outward drift at the end of a turning
+    # arm (soft friction alone lets it slip out at about 9 mm/s, MODEL.md).
+    assert (F.moved_in_grip_mm(env, run.qpos, settle) < 3.0).all()
+    assert (F.moved_in_grip_mm(env, qc, settle) < 3.0).all()
 
 
-def test_turning_with_a_held_cup_slips_outward_at_the_known_rate(env, held_starts):
-    """The remaining simplification (MODEL.md): soft friction lets a cup held at the
-    end of a turning arm drift outward, in both engines; guard its size."""
+def test_grasp_lock_engages_on_a_squeeze_and_releases_on_opening(env, held_starts):
+    """The lock takes the cup only when both fingers squeeze it, and opening the
+    gripper lets it fall: a held cup dropped over the floor lands."""
     settle = 10
-    run = F.rollout(env, held_starts, _hold("turn", settle))
-    cup = F.cup_pos(env, run.qpos)
-    base = env.joint_positions(run.qpos)
-    radial = np.hypot(cup[..., 0] - base["base_x"], cup[..., 1] - base["base_y"])
-    drift = (radial[:, -1] - radial[:, settle + 10]) / ((T - settle - 10) * 0.1)
-    assert (drift < 0.015).all(), drift  # m/s, at full turning speed (1.9 rad/s)
+    acts = np.array([F.MOTIONS["still"]] * settle + [(0, 0, 0, 0, 0, 1.0)] * (T - settle),
+                    np.float32)
+    run = F.rollout(env, held_starts, jp.asarray(np.broadcast_to(acts, (B, T, 6))))
+    assert not run.locked[:, 0].any()  # a start is unlocked
+    assert run.locked[:, settle].all()
+    # It lets go when the opening target passes the fingers (a full squeeze has the
+    # target 5.5 cm inside them, 0.55 s at the gripper's top speed).
+    assert not run.locked[:, settle + 8:].any()
+    z = F.cup_pos(env, run.qpos)[:, -1, 2]
+    assert (z < env._cup_half_height + 0.005).all(), z  # on the floor, upright or not
+    # Fingers that never close never lock, even with the cup between them.
+    wide = jp.zeros((B, T, 6))
+    assert not F.rollout(env, held_starts, wide).locked.any()
 
 
 def test_sliding_cup_gains_no_energy(env):

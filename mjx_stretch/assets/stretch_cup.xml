@@ -170,9 +170,9 @@
     </body>
   </worldbody>
 
-  <!-- The env's commanded joint speeds (one per action channel), carried in the
-       physics state so that an auto-reset restores them with the rest. -->
-  <size nuserdata="24"/>
+  <!-- The episode's memory (env.USERDATA: commanded speeds, reward context, the grasp
+       lock's pose), carried in the physics state so that an auto-reset restores it. -->
+  <size nuserdata="31"/>
 
   <!-- Position servos on every joint; the env moves their targets at bounded speeds
        and accelerations (the RE1's motion limits). -->
@@ -197,6 +197,11 @@
        a sideways load on a held cup cannot push both fingers aside. -->
   <equality>
     <joint name="fingers_mirror" joint1="finger_r" joint2="finger_l" polycoef="0 1 0 0 0"/>
+    <!-- The grasp lock: while the closed gripper squeezes the cup, a weld holds the cup
+         where the grip took it (its relative pose is set per env by env.py).  Friction
+         alone lets a cup at the end of a turning arm slip out (MODEL.md). -->
+    <weld name="grasp_lock" body1="wrist" body2="cup" active="false"
+          solref="0.02 1" solimp="0.95 0.99 0.001"/>
   </equality>
 
   <!-- Grasp detection: the number of contacts between each pad and the cup (MJX matches
