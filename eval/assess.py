@@ -159,6 +159,10 @@ class AssessCLIConfig:
     # Another run directory (or "scripted") assessed on the same start states: adds
     # paired tests (t and Wilcoxon on ratings, McNemar on success) of run_dir against it.
     against: str = ""
+    # Instead of assessing: "A,B", two policies of a study's results.json (--results)
+    # compared on their recorded episodes (the study assesses all on the same starts).
+    compare: str = ""
+    results: str = ""  # a study's results.json (study.paper), for --compare
     n_episodes: int = 1000
     n_rated: int = 200
     seed: int = 12345
@@ -186,16 +190,57 @@ def _summary_line(name: str, r: dict[str, Any]) -> str:
             f"{b['lifted_fraction']:.0%} of travel, knocked over {b['knocked_over']:.1%}")
 
 
+def paired_comparison(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Paired tests of assessment ``a`` against ``b`` on the same episodes: t and
+    Wilcoxon on the ratings, McNemar on success."""
+    from common.stats import mcnemar, paired_tests
+
+    pt = paired_tests(a["humanness"]["ratings"], b["humanness"]["ratings"])
+    mc = mcnemar(a["success"]["per_episode"], b["success"]["per_episode"])
+    return {"humanness_paired": dataclasses.asdict(pt),
+            "success_mcnemar": dataclasses.asdict(mc)}
+
+
+def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
+    pt, mc = c["humanness_paired"], c["success_mcnemar"]
+    return (f"[assess] {a} against {b}: humanness difference {pt['mean_difference']:+.2f}, "
+            f"paired t p={pt['paired_p']:.3g}, Wilcoxon p={pt['wilcoxon_p']:.3g}; success "
+            f"McNemar p={mc['p_value']:.3g} ({mc['only_a']} only {a}, {mc['only_b']} only {b})")
+
+
+def _compare_recorded(cfg: AssessCLIConfig) -> dict[str, Any]:
+    import json
+
+    from common import cli, io
+
+    names = cfg.compare.split(",")
+    if len(names) != 2 or not cfg.results:
+        raise cli.ConfigError("--compare takes two policy names A,B and needs --results")
+    recorded = json.loads(Path(cfg.results).read_text())["results"]
+    missing = [n for n in names if n not in recorded]
+    if missing:
+        raise cli.ConfigError(f"--compare: {', '.join(missing)} not in {cfg.results} "
+                              f"(it has {', '.join(sorted(recorded))})")
+    c = {"a": names[0], "b": names[1], "results": cfg.results,
+         **paired_comparison(recorded[names[0]], recorded[names[1]])}
+    print(_comparison_line(names[0], names[1], c), flush=True)
+    if cfg.out:
+        io.write_json(cfg.out, c)
+    return c
+
+
 def main(argv: Any = None) -> dict[str, Any]:
-    """Assess ``--run_dir`` (and ``--against``) and write the summary JSON."""
+    """Assess ``--run_dir`` (and ``--against``) and write the summary JSON; or, with
+    ``--compare``, compare two recorded assessments."""
     import sys
 
     from common import cli, io
-    from common.stats import mcnemar, paired_tests
     from train import run_dir as rd
 
     cfg, _ = cli.parse_config(list(sys.argv[1:] if argv is None else argv),
                               {"default": AssessCLIConfig}, "default")
+    if cfg.compare:
+        return _compare_recorded(cfg)
     if not cfg.run_dir:
         raise cli.ConfigError("--run_dir is required (a run directory or 'scripted')")
     policy = _policy_arg(cfg.run_dir)
@@ -214,16 +259,9 @@ def main(argv: Any = None) -> dict[str, Any]:
     if cfg.against:
         base, _ = assessor.assess(other)
         print(_summary_line(cfg.against, base), flush=True)
-        pt = paired_tests(result["humanness"]["ratings"], base["humanness"]["ratings"])
-        mc = mcnemar(result["success"]["per_episode"], base["success"]["per_episode"])
-        result["against"] = {"policy": cfg.against, "assessment": base,
-                             "humanness_paired": dataclasses.asdict(pt),
-                             "success_mcnemar": dataclasses.asdict(mc)}
-        print(f"[assess] against {cfg.against}: humanness difference "
-              f"{pt.mean_difference:+.2f}, paired t p={pt.paired_p:.3g}, Wilcoxon "
-              f"p={pt.wilcoxon_p:.3g}; success McNemar p={mc.p_value:.3g} "
-              f"({mc.only_a} only {cfg.run_dir}, {mc.only_b} only {cfg.against})",
-              flush=True)
+        c = paired_comparison(result, base)
+        result["against"] = {"policy": cfg.against, "assessment": base, **c}
+        print(_comparison_line(cfg.run_dir, cfg.against, c), flush=True)
     io.write_json(out, result)
     print(f"[assess] -> {out}", flush=True)
     return result

@@ -80,6 +80,10 @@ USERDATA: dict[str, tuple[int, int]] = {
 }
 USERDATA_SIZE = sum(n for _, n in USERDATA.values())
 
+# The grasp lock engages only with the fingers held apart by the cup: each at least
+# this much short of its radius (m; a grip presses the pads about 1 mm in).
+_LOCK_APERTURE_SLACK = 0.004
+
 # The info key under which a state records its last step's reward inputs (the
 # `RewardContext` and the unstable flag), with ``record_reward_inputs=True``.
 REWARD_INPUTS = "reward_inputs"
@@ -345,11 +349,18 @@ class CupPlacementEnv(Env):
             tuple(int(m.sensor_adr[m.sensor(f"touch_{g}").id]) for g in pads) for pads in PADS)
         self._mast_x = float(m.body("lift").pos[0])  # the arm's line in the base frame
         self._lock_eq = m.equality(LOCK).id
+        # The grasp site in the wrist's frame, and how far along the pointing axis (the
+        # wrist's y) a pad reaches from it: half its length plus its radius.
+        self._grasp_local = jp.asarray(m.site_pos[self._grasp_site], jp.float32)
+        pad = m.geom(PADS[0][0])
+        self._pad_reach = float(pad.size[1] + pad.size[0])
         if (m.eq_type[self._lock_eq] != mujoco.mjtEq.mjEQ_WELD
                 or m.eq_obj1id[self._lock_eq] != self._gripper_body
                 or m.eq_obj2id[self._lock_eq] != self._cup_body):
             raise ValueError(f"{ASSET}: equality {LOCK!r} must weld body1 'wrist' to "
                              "body2 'cup'")
+        if m.site_bodyid[self._grasp_site] != self._gripper_body:
+            raise ValueError(f"{ASSET}: site 'grasp' must be on body 'wrist'")
         self._lead_cap = self._target_lead_caps()
 
     def _target_lead_caps(self) -> jax.Array:
@@ -591,7 +602,8 @@ class CupPlacementEnv(Env):
         """Switch the grasp lock for the coming control step.
 
         The lock holds while the gripper squeezes (its servo target inside the fingers)
-        and engages when it squeezes with both fingers on the cup; opening releases it.
+        and engages when it squeezes with both fingers on the cup and the cup between
+        them; opening releases it.
         On engaging, the weld takes the cup's pose in the wrist's frame as it is, so the
         cup does not move; the pads' contacts still act, and the weld's forces act on
         the robot like a grip's.
@@ -599,10 +611,15 @@ class CupPlacementEnv(Env):
         q_finger = data.qpos[self._qadr["finger_l"]]
         squeezing = targets[self._act["gripper"]] < q_finger - 1e-3
         was = data.eq_active[self._lock_eq]
-        lock = squeezing & (was | (self._touching(data) > 0))
         w, c = self._gripper_body, self._cup_body
         rel_pos = data.xmat[w].T @ (data.xpos[c] - data.xpos[w])
         rel_quat = _quat_mul(_quat_conj(data.xquat[w]), data.xquat[c])
+        # A grasp has the cup between the fingers: they stand about its width apart and
+        # its axis lies along the pads, not beyond their tips (a closed gripper poking
+        # the cup touches it with both pads' ends, and must push, not grab).
+        apart = q_finger >= self._cup_radius - _LOCK_APERTURE_SLACK
+        along = jp.abs(rel_pos[1] - self._grasp_local[1]) <= self._pad_reach
+        lock = squeezing & (was | ((self._touching(data) > 0) & apart & along))
         pose = jp.where(lock & ~was, jp.concatenate([rel_pos, rel_quat]),
                         _ud(data.userdata, "lock_pose"))
         return data.replace(eq_active=data.eq_active.at[self._lock_eq].set(lock),

@@ -137,6 +137,8 @@ def test_push_slides_the_cup_as_c_does(env, height):
     starts = F.push_starts(env, _keys(4), height)
     acts = jp.tile(jp.array([0, 0, 0, 1.0, 0, -1.0]), (B, T, 1))
     run = F.rollout(env, starts, acts)
+    # Both closed pads' ends touch the cup: a push, which the grasp lock must not grab.
+    assert not run.locked.any()
     tilt = np.degrees(np.arccos(np.clip(F.cup_up(env, run.qpos)[..., 2], -1, 1)))
     assert (tilt.max(1) < 15).all(), tilt.max(1)
     p = F.cup_pos(env, run.qpos)

@@ -297,6 +297,18 @@ def test_assess_cli_matches_the_study_and_pairs_policies(study, tmp_path):
         results["scripted"]["humanness"]["ratings"])
     assert paired["mean_difference"] == pytest.approx(diff)
     assert r["against"]["success_mcnemar"]["n"] == 16
+    # The same comparison from the study's records, without simulating: the study's
+    # paired t of the baseline against the scripted controller.
+    c = assess.main(["--compare=scripted,baseline", f"--results={root / 'results.json'}",
+                     f"--out={tmp_path / 'c.json'}"])
+    pt = c["humanness_paired"]
+    assert pt["n"] == len(results["baseline"]["humanness"]["ratings"])
+    assert pt["mean_difference"] == pytest.approx(
+        np.mean(results["scripted"]["humanness"]["ratings"])
+        - np.mean(results["baseline"]["humanness"]["ratings"]))
+    assert json.loads((tmp_path / "c.json").read_text())["a"] == "scripted"
+    with pytest.raises(cli.ConfigError, match="nobody not in"):
+        assess.main(["--compare=nobody,baseline", f"--results={root / 'results.json'}"])
 
 
 def test_assess_cli_refuses_bad_input(tmp_path):
