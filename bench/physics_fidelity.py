@@ -55,7 +55,7 @@ def held(env: CupPlacementEnv, seeds: int, hold_s: float) -> list[dict]:
                      "seeds_over_5mm": int((sag < -5).sum()),
                      "worst_moved_in_grip_mm": float(F.moved_in_grip_mm(env, run.qpos,
                                                                         settle).max()),
-                     "holding_at_end": int(run.grasped[:, -1].sum()),
+                     "holding_at_end": int(run.touching[:, -1].sum()),  # pads on the cup
                      "c_worst_sag_mm": float(sag_c.min()),
                      "c_seeds_over_5mm": int((sag_c < -5).sum()),
                      "c_worst_moved_in_grip_mm": float(F.moved_in_grip_mm(env, qc,

@@ -80,8 +80,9 @@ class WarpBenchConfig:
     scripted_episodes: int = 1000  # episodes of the scripted controller per backend (0: off)
     noslip: int = 0  # > 0: also a Warp row with opt.noslip_iterations = this
     noslip_batches: tuple[int, ...] = (16384,)  # throughput batches of the noslip row
-    # Also a row per backend with the grasp lock never engaging (the model without its
-    # cost: the lock's weld adds constraint rows only while it holds), at noslip_batches.
+    # Also a row per backend with the grasp lock never engaging, at noslip_batches: on
+    # Warp the weld's rows exist only while it holds; the JAX backend always builds them,
+    # masked. Random actions seldom grip, so this prices the weld's presence.
     lock_off: bool = False
     held_seeds: int = 64  # held-cup scenario: grips per motion (0: off)
     held_s: float = 10.0  # seconds of each motion after the grip settles
@@ -223,28 +224,29 @@ def held(env: CupPlacementEnv, impl: str, seeds: int, hold_s: float,
     def run(keys: jax.Array, acts: jax.Array) -> tuple[jax.Array, jax.Array]:
         s = starts(keys)
         step = vmap_states(env.step, s, impl, returns_state=True)
+        # Holding: both pads still on the cup (the grasped metric counts a locked cup).
         feat = vmap_states(lambda st: (
             env.trajectory_features(st)["cup_pos"]
-            - st.pipeline_state.site_xpos[env._grasp_site], st.metrics["grasped"]),
-            s, impl, returns_state=False)
+            - st.pipeline_state.site_xpos[env._grasp_site],
+            env._touching(st.pipeline_state)), s, impl, returns_state=False)
 
         def body(s: Any, a: jax.Array) -> tuple[Any, tuple[jax.Array, jax.Array]]:
             s = step(s, jnp.broadcast_to(a, (seeds, a.shape[0])))
             return s, feat(s)
 
-        _, (rel, grasped) = jax.lax.scan(body, s, acts)
-        return jnp.linalg.norm(rel, axis=-1), grasped
+        _, (rel, touching) = jax.lax.scan(body, s, acts)
+        return jnp.linalg.norm(rel, axis=-1), touching
 
     out = {}
     for motion in motions:  # one program: the motions are data of one shape
         acts = jnp.asarray([F.MOTIONS["still"]] * settle + [F.MOTIONS[motion]] * steps,
                            jnp.float32)
-        dist, grasped = (np.asarray(x) for x in run(keys, acts))  # [T, seeds]
+        dist, touching = (np.asarray(x) for x in run(keys, acts))  # [T, seeds]
         slip = 1000.0 * np.abs(dist[settle:] - dist[settle - 1:settle]).max(0)
         out[motion] = {"seeds": seeds, "hold_s": hold_s,
                        "worst_slip_mm": float(slip.max()),
                        "median_slip_mm": float(np.median(slip)),
-                       "holding_at_end": int((grasped[-1] > 0.5).sum())}
+                       "holding_at_end": int((touching[-1] > 0.5).sum())}
     return out
 
 

@@ -192,20 +192,25 @@ def _summary_line(name: str, r: dict[str, Any]) -> str:
 
 def paired_comparison(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     """Paired tests of assessment ``a`` against ``b`` on the same episodes: t and
-    Wilcoxon on the ratings, McNemar on success."""
+    Wilcoxon on the ratings, McNemar on success (None where an assessment kept no
+    per-episode success, as older study records did not)."""
     from common.stats import mcnemar, paired_tests
 
     pt = paired_tests(a["humanness"]["ratings"], b["humanness"]["ratings"])
-    mc = mcnemar(a["success"]["per_episode"], b["success"]["per_episode"])
+    per = [x["success"].get("per_episode") for x in (a, b)]
+    mc = mcnemar(*per) if per[0] is not None and per[1] is not None else None
     return {"humanness_paired": dataclasses.asdict(pt),
-            "success_mcnemar": dataclasses.asdict(mc)}
+            "success_mcnemar": dataclasses.asdict(mc) if mc is not None else None}
 
 
 def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
     pt, mc = c["humanness_paired"], c["success_mcnemar"]
+    success = ("no per-episode success recorded" if mc is None else
+               f"McNemar p={mc['p_value']:.3g} ({mc['only_a']} only {a}, {mc['only_b']} "
+               f"only {b})")
     return (f"[assess] {a} against {b}: humanness difference {pt['mean_difference']:+.2f}, "
             f"paired t p={pt['paired_p']:.3g}, Wilcoxon p={pt['wilcoxon_p']:.3g}; success "
-            f"McNemar p={mc['p_value']:.3g} ({mc['only_a']} only {a}, {mc['only_b']} only {b})")
+            + success)
 
 
 def _compare_recorded(cfg: AssessCLIConfig) -> dict[str, Any]:
@@ -213,14 +218,25 @@ def _compare_recorded(cfg: AssessCLIConfig) -> dict[str, Any]:
 
     from common import cli, io
 
-    names = cfg.compare.split(",")
-    if len(names) != 2 or not cfg.results:
-        raise cli.ConfigError("--compare takes two policy names A,B and needs --results")
-    recorded = json.loads(Path(cfg.results).read_text())["results"]
+    names = [n.strip() for n in cfg.compare.split(",")]
+    if len(names) != 2 or names[0] == names[1] or not cfg.results or cfg.run_dir:
+        raise cli.ConfigError("--compare takes two different policy names A,B and "
+                              "--results (a study's results.json), not --run_dir")
+    path = Path(cfg.results)
+    if not path.is_file():
+        raise cli.ConfigError(f"--results: {path} is not a file")
+    recorded = json.loads(path.read_text()).get("results")
+    if not isinstance(recorded, dict):
+        raise cli.ConfigError(f"--results: {path} is not a study's results.json "
+                              "(no 'results' record)")
     missing = [n for n in names if n not in recorded]
     if missing:
         raise cli.ConfigError(f"--compare: {', '.join(missing)} not in {cfg.results} "
                               f"(it has {', '.join(sorted(recorded))})")
+    sizes = [len(recorded[n]["humanness"]["ratings"]) for n in names]
+    if sizes[0] != sizes[1]:
+        raise cli.ConfigError(f"--compare: {names[0]} has {sizes[0]} ratings and "
+                              f"{names[1]} {sizes[1]}: not rated on the same episodes")
     c = {"a": names[0], "b": names[1], "results": cfg.results,
          **paired_comparison(recorded[names[0]], recorded[names[1]])}
     print(_comparison_line(names[0], names[1], c), flush=True)
@@ -241,6 +257,8 @@ def main(argv: Any = None) -> dict[str, Any]:
                               {"default": AssessCLIConfig}, "default")
     if cfg.compare:
         return _compare_recorded(cfg)
+    if cfg.results:
+        raise cli.ConfigError("--results is read only with --compare=A,B")
     if not cfg.run_dir:
         raise cli.ConfigError("--run_dir is required (a run directory or 'scripted')")
     policy = _policy_arg(cfg.run_dir)

@@ -604,13 +604,14 @@ class CupPlacementEnv(Env):
         The lock holds while the gripper squeezes (its servo target inside the fingers)
         and engages when it squeezes with both fingers on the cup and the cup between
         them; opening releases it.
-        On engaging, the weld takes the cup's pose in the wrist's frame as it is, so the
-        cup does not move; the pads' contacts still act, and the weld's forces act on
-        the robot like a grip's.
+        On engaging, the weld takes the cup's pose in the wrist's frame as the last
+        physics step's kinematics have it (10 ms old: a held cup barely moves in the
+        grip), so the cup does not jump; the pads' contacts still act, and the weld's
+        forces act on the robot like a grip's.
         """
         q_finger = data.qpos[self._qadr["finger_l"]]
         squeezing = targets[self._act["gripper"]] < q_finger - 1e-3
-        was = data.eq_active[self._lock_eq]
+        was = data.eq_active[self._lock_eq].astype(bool)
         w, c = self._gripper_body, self._cup_body
         rel_pos = data.xmat[w].T @ (data.xpos[c] - data.xpos[w])
         rel_quat = _quat_mul(_quat_conj(data.xquat[w]), data.xquat[c])

@@ -54,7 +54,8 @@ class Run:
     qvel: np.ndarray  # [B, T+1, nv]
     ctrl: np.ndarray  # [B, T+1, nu] servo targets at the end of each control step
     grip_z: np.ndarray  # [B, T+1] grasp-site height
-    grasped: np.ndarray  # [B, T+1]
+    grasped: np.ndarray  # [B, T+1] (a locked cup counts)
+    touching: np.ndarray  # [B, T+1] both fingers' pads on the cup
     unstable: np.ndarray  # [B, T]
     start: dict[str, np.ndarray]  # the start state, for the C replay
     # The grasp lock through each control step (set at its start): on/off [B, T+1] and
@@ -247,7 +248,8 @@ def rollout(env: CupPlacementEnv, starts: State, actions: jax.Array) -> Run:
     d = starts.pipeline_state
     start = {k: np.asarray(getattr(d, k)) for k in ("qpos", "qvel", "ctrl", "mocap_pos")}
     return Run(qpos=out["qpos"], qvel=out["qvel"], ctrl=out["ctrl"], grip_z=out["grip_z"],
-               grasped=out["grasped"], unstable=out["unstable"], start=start,
+               grasped=out["grasped"], touching=out["touching"], unstable=out["unstable"],
+               start=start,
                locked=out["locked"], lock_pose=out["lock_pose"])
 
 
@@ -257,6 +259,7 @@ def _compiled_rollout(env: CupPlacementEnv) -> Callable[[State, jax.Array], dict
         d = s.pipeline_state
         return {"qpos": d.qpos, "qvel": d.qvel, "ctrl": d.ctrl,
                 "grip_z": d.site_xpos[env._grasp_site, 2], "grasped": s.metrics["grasped"],
+                "touching": env._touching(d),
                 "locked": env.grasp_locked(d), "lock_pose": env.lock_pose(d)}
 
     def one(s0: State, acts: jax.Array) -> dict[str, jax.Array]:
@@ -286,7 +289,7 @@ def replay_in_c(env: CupPlacementEnv, run: Run, model: mujoco.MjModel | None = N
     m = copy_model(model if model is not None else env.mj_model)
     if configure is not None:
         configure(m)
-    lock = env.mj_model.equality(LOCK).id
+    lock = m.equality(LOCK).id
     n = round(env.config.control_dt / m.opt.timestep)
     batch, steps = run.ctrl.shape[0], run.ctrl.shape[1] - 1
     out = np.zeros((batch, steps + 1, m.nq))

@@ -61,7 +61,7 @@ def test_held_cup_does_not_sag(env, held_starts, motion):
     settle = 10
     run = F.rollout(env, held_starts, _hold(motion, settle))
     assert (F.sag_mm(env, run, settle) > -3.0).all()
-    assert run.grasped[:, -1].all() and run.locked[:, settle:].all()
+    assert run.touching[:, -1].all() and run.locked[:, settle:].all()
     qc = F.replay_in_c(env, run)
     rel_c = F.cup_pos(env, qc)[..., 2] - run.grip_z
     sag_c = 1000 * (rel_c[:, settle:] - rel_c[:, settle:settle + 1]).min(1)
@@ -86,9 +86,13 @@ def test_grasp_lock_engages_on_a_squeeze_and_releases_on_opening(env, held_start
     assert not run.locked[:, settle + 8:].any()
     z = F.cup_pos(env, run.qpos)[:, -1, 2]
     assert (z < env._cup_half_height + 0.005).all(), z  # on the floor, upright or not
-    # Fingers that never close never lock, even with the cup between them.
-    wide = jp.zeros((B, T, 6))
-    assert not F.rollout(env, held_starts, wide).locked.any()
+    # Pads on the cup but no squeeze (servo targets where the joints are, lock off):
+    # no lock; squeezing the same grip locks it at once.
+    _, place = F._start_programs(env)
+    resting = place(held_starts, jp.asarray(run.qpos[:, settle]), jp.asarray(run.qvel[:, settle]))
+    idle = F.rollout(env, resting, jp.zeros((B, T, 6)))
+    assert idle.touching[:, 0].all() and not idle.locked.any()
+    assert F.rollout(env, resting, _hold("still", settle)).locked[:, 1].all()
 
 
 def test_sliding_cup_gains_no_energy(env):

@@ -297,8 +297,8 @@ def test_assess_cli_matches_the_study_and_pairs_policies(study, tmp_path):
         results["scripted"]["humanness"]["ratings"])
     assert paired["mean_difference"] == pytest.approx(diff)
     assert r["against"]["success_mcnemar"]["n"] == 16
-    # The same comparison from the study's records, without simulating: the study's
-    # paired t of the baseline against the scripted controller.
+    # The comparison from the study's records, without simulating: the scripted
+    # controller against the baseline, on the study's own rated episodes.
     c = assess.main(["--compare=scripted,baseline", f"--results={root / 'results.json'}",
                      f"--out={tmp_path / 'c.json'}"])
     pt = c["humanness_paired"]
