@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jp
 import mujoco
+from brax import math as brax_math
 from brax.envs.base import Env, State
 from mujoco import mjx
 
@@ -614,7 +615,7 @@ class CupPlacementEnv(Env):
         was = data.eq_active[self._lock_eq].astype(bool)
         w, c = self._gripper_body, self._cup_body
         rel_pos = data.xmat[w].T @ (data.xpos[c] - data.xpos[w])
-        rel_quat = _quat_mul(_quat_conj(data.xquat[w]), data.xquat[c])
+        rel_quat = brax_math.quat_mul(brax_math.quat_inv(data.xquat[w]), data.xquat[c])
         # A grasp has the cup between the fingers: they stand about its width apart and
         # its axis lies along the pads, not beyond their tips (a closed gripper poking
         # the cup touches it with both pads' ends, and must push, not grab).
@@ -622,7 +623,7 @@ class CupPlacementEnv(Env):
         along = jp.abs(rel_pos[1] - self._grasp_local[1]) <= self._pad_reach
         lock = squeezing & (was | ((self._touching(data) > 0) & apart & along))
         pose = jp.where(lock & ~was, jp.concatenate([rel_pos, rel_quat]),
-                        _ud(data.userdata, "lock_pose"))
+                        self.lock_pose(data))
         return data.replace(eq_active=data.eq_active.at[self._lock_eq].set(lock),
                             userdata=_set_ud(data.userdata, lock_pose=pose))
 
@@ -742,20 +743,6 @@ class CupPlacementEnv(Env):
             invalid_action=invalid_action,
         )
         return metrics
-
-
-def _quat_conj(q: jax.Array) -> jax.Array:
-    return q * jp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
-
-
-def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Hamilton product of quaternions (w, x, y, z), MuJoCo's convention."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def _rot2(yaw: jax.Array) -> jax.Array:
