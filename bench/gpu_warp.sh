@@ -19,13 +19,18 @@
 #      SAC_IMPLS picks the backends).
 #   STAGES (default "jax warp learned sac") picks stages: STAGES=sac SAC_IMPLS=warp
 #   SAC_RUNS="..." runs a sweep on Warp alone.
-# WORK=paper (STAGES default "paper"; e.g. STAGES="warp learned paper" checks the env on
-#   Warp first): `make paper PRESET=gpu` on Warp (--env.impl=warp, contact capacity
-#   NACONMAX) through bench/gpu_paper.sh (no rendering: the report is rendered on a
-#   CPU machine from what it brings back): first Tables I-II's policies (TABLES_1_2,
-#   timed apart), then the rest into the same run root; PAPER_ARGS go to both. A call
-#   brings back paper_gpu.tgz, the study's records as they stand, and the state.tgz of
-#   the last stage that ended (see bench/gpu_paper.sh for carrying both over).
+# WORK=paper (STAGES default "paper"; e.g. STAGES="profile paper" profiles SAC's step on
+#   Warp first, "warp learned paper" checks the env): `make paper PRESET=gpu` on Warp
+#   (--env.impl=warp, contact capacity NACONMAX) through bench/gpu_paper.sh (no
+#   rendering: the report is rendered on a CPU machine from what it brings back), one
+#   call of the study per group of PAPER_GROUPS (";"-separated --policies lists, "all"
+#   for the rest of the preset; default Tables I-II's policies, timed apart, then all),
+#   into one run root, JOBS runs at a time (the study's --jobs); PAPER_ARGS go to every
+#   group. A call brings back paper_gpu.tgz, the study's records as they stand (the
+#   runs' logs in logs/), and the state.tgz of the last group that ended (see
+#   bench/gpu_paper.sh for carrying both over).
+# Stage "profile" (either WORK): bench.profile_sac on Warp at the GPU preset
+#   (PROFILE_ARGS), profile.json; its trace comes back as trace.tgz when under 15 MB.
 # The work takes its settings (WORK, STAGES and the rest) from the call that starts it.
 # $OUT gets warp.log and the JSON written so far (WORK=paper: the archives above);
 # DONE when all stages ended, FAILED (with the reason)
@@ -76,18 +81,27 @@ if [ "${1:-}" = --work ]; then
       --env.warp_naconmax=$(( 32 * $(echo $lb | tr , '\n' | sort -n | tail -1) )) \
       --out=$work/env_learned_warp.json 2>&1
   fi
+  if has profile; then
+    stage "profile: SAC's training step on Warp"
+    timeout ${PROFILE_S:-300} python -m bench.profile_sac --env_impl=warp \
+      --trace_dir=/tmp/sac_trace --out=$work/profile.json ${PROFILE_ARGS:-} 2>&1 \
+      | grep --line-buffered -v -i "import warp\|import mujoco_warp"
+    tar czf $work/.trace.tgz -C /tmp sac_trace 2>/dev/null \
+      && [ $(stat -c %s $work/.trace.tgz) -lt 15000000 ] && mv $work/.trace.tgz $work/trace.tgz
+  fi
   if has paper; then
     # bench/gpu_paper.sh runs the study (one implementation of its run root, what it
     # keeps and what it brings back); its output goes to $work/out, which calls copy.
     mkdir -p $work/out
-    warp="--env.impl=warp --env.warp_naconmax=${NACONMAX:-131072}"
-    stage "paper: Tables I-II (${TABLES_1_2:=baseline,rlhf_large,rlhf_small,ours})"
-    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} \
-      PAPER_ARGS="$warp --policies=$TABLES_1_2 ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
-      || { echo "Tables I-II failed" > $work/FAILED; exit 1; }
-    stage "paper: the rest"
-    OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} PAPER_ARGS="$warp ${PAPER_ARGS:-}" \
-      bash bench/gpu_paper.sh || { echo "the study failed" > $work/FAILED; exit 1; }
+    warp="--env.impl=warp --env.warp_naconmax=${NACONMAX:-131072} --jobs=${JOBS:-1}"
+    IFS=';' read -ra groups <<< "${PAPER_GROUPS:-baseline,rlhf_large,rlhf_small,ours;all}"
+    for group in "${groups[@]}"; do
+      policies=""; [ "$group" = all ] || policies="--policies=$group"
+      stage "paper: $group, ${JOBS:-1} at a time"
+      OUT=$work/out SITE_READY=1 PAPER_S=${PAPER_S:-3000} \
+        PAPER_ARGS="$warp $policies ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
+        || { echo "the study failed in group $group" > $work/FAILED; exit 1; }
+    done
     stage "all done"
     touch $work/DONE
     exit 0
@@ -146,7 +160,8 @@ done
 [ -f $work/DONE ] || [ -f $work/FAILED ] || alive || echo "the work ended without DONE or FAILED" \
   "(killed?): its log follows" > $work/FAILED
 tail -c 7000 $work/warp.log
-cp $work/warp.log $work/*.json $work/out/state.tgz $work/out/paper.log $OUT/ 2>/dev/null
+cp $work/warp.log $work/*.json $work/trace.tgz $work/out/state.tgz $work/out/paper.log $OUT/ \
+  2>/dev/null
 # The study's records as they are now, in gpu_paper.sh's layout (its own archive is
 # written only when a stage ends, and a stage cut by the machine's going back writes none).
 [ -d /tmp/runs/paper ] && tar czf $OUT/paper_gpu.tgz -C /tmp/runs --exclude=checkpoints \

@@ -2,6 +2,7 @@
 
     python -m bench.profile_sac --trace_dir=/tmp/sac_trace --out=profile.json
                                     # cup env, GPU preset sizes (bench/gpu_profile.sh)
+    python -m bench.profile_sac --env_impl=warp   # the env on MJX's Warp backend
     python -m bench.profile_sac --preset=tiny --env=toy --epochs=1 --breakdown=false
                                     # seconds on a CPU
 
@@ -45,6 +46,11 @@ class ProfileConfig:
 
     sac: sac.SACConfig = dataclasses.field(default_factory=sac.gpu_preset)
     env: str = "cup"  # cup | toy
+    # The cup env's MJX backend: jax, or warp (a GPU run's; contact capacity per env of
+    # the larger of the training and evaluation batches, as bench.sac_sweep's).
+    env_impl: str = "jax"
+    warp_naconmax_per_env: int = 32
+    warp_njmax: int = 128
     epochs: int = 2  # traced training epochs (after an untraced warm-up epoch)
     steps_per_epoch: int = 64  # training steps an epoch (sets num_timesteps)
     trace_dir: str = "/tmp/sac_trace"  # where jax.profiler writes the trace
@@ -201,6 +207,14 @@ def top_costs(path: Path, top: int,
     device = {p for p, n in pname.items() if "/device:" in n and "CPU" not in n.upper()}
     spans = [e for e in events if e.get("ph") == "X" and "dur" in e
              and (e.get("args") or {}).get("hlo_op")]
+    # Device events of no XLA op: kernels a custom call launched itself (MJX's Warp
+    # backend steps the physics so), copies, module spans. Listed apart, by name, not
+    # in the stages: which of them overlap XLA's ops the trace alone does not say.
+    foreign: dict[str, float] = collections.defaultdict(float)
+    for e in events:
+        if (e.get("ph") == "X" and "dur" in e and e.get("pid") in device
+                and not (e.get("args") or {}).get("hlo_op")):
+            foreign[str(e.get("name", ""))] += float(e["dur"])
     if any(e["pid"] in device for e in spans):
         spans = [e for e in spans if e["pid"] in device]
         where = "device"
@@ -228,8 +242,10 @@ def top_costs(path: Path, top: int,
                          "source": next((f for f in files if f), "")})
     stages = [{"stage": k, "total_ms": v / 1e3, "share": v / total if total else 0.0}
               for k, v in sorted(by_stage.items(), key=lambda kv: -kv[1])]
+    outside = [{"name": k, "total_ms": v / 1e3}
+               for k, v in sorted(foreign.items(), key=lambda kv: -kv[1])[:top]]
     return {"trace": str(path), "counted": where, "total_ms": total / 1e3,
-            "events": len(spans), "rows": rows, "stages": stages}
+            "events": len(spans), "rows": rows, "stages": stages, "outside_xla_ops": outside}
 
 
 def _lookup(sources: dict[str, dict[str, tuple[str, tuple[str, ...]]]], module: str,
@@ -248,10 +264,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise cli.ConfigError("--epochs, --steps_per_epoch and --top must be positive")
     from bench.sac_throughput import make_env
 
-    env = make_env(bench.env)
     cfg = sized(bench)
+    most = max(cfg.num_envs, cfg.eval_episodes)
+    env = make_env(bench.env, bench.env_impl, most * bench.warp_naconmax_per_env,
+                   bench.warp_njmax)
     dev = jax.devices()
-    print(f"# device: {len(dev)} x {dev[0].device_kind} ({dev[0].platform}); env: {bench.env}; "
+    print(f"# device: {len(dev)} x {dev[0].device_kind} ({dev[0].platform}); env: {bench.env} "
+          f"(MJX backend {bench.env_impl}); "
           f"num_envs={cfg.num_envs} batch={cfg.batch_size} "
           f"updates/step={cfg.grad_updates_per_step} hidden={cfg.hidden_sizes} "
           f"critic={cfg.critic_hidden_sizes} dtype={cfg.network_dtype} n_step={cfg.n_step}",
@@ -275,6 +294,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         print(f"| {r['program']} | {r['op']} | {r['stage']} | {r['total_ms']:.2f} | "
               f"{r['share']:.1%} | {r['count']:,} | {r['op_name'][-70:]} | "
               f"{r['source'].split('site-packages/')[-1]} |")
+    if costs["outside_xla_ops"]:
+        print(f"# device events of no XLA op (custom calls' own kernels, copies), top "
+              f"{len(costs['outside_xla_ops'])}")
+        print("| event | total ms |")
+        print("|---|---|")
+        for r in costs["outside_xla_ops"]:
+            print(f"| {r['name'][:90]} | {r['total_ms']:.2f} |")
     result: dict[str, Any] = {"device": dev[0].device_kind, "config": cfg, "run": run,
                               "top_costs": costs}
     if bench.breakdown:

@@ -312,12 +312,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                 continue
             budget = min(budget, left)
         if sweep.env_impl == "warp":  # Warp's contact capacity is fixed per batch size
-            from mjx_stretch.env import CupPlacementEnv, EnvConfig
-
             most = max(cfg.num_envs, sweep.eval_episodes)
-            env = CupPlacementEnv(EnvConfig(impl="warp",
-                                            warp_naconmax=most * sweep.warp_naconmax_per_env,
-                                            warp_njmax=sweep.warp_njmax))
+            env = make_env("cup", "warp", most * sweep.warp_naconmax_per_env, sweep.warp_njmax)
         row = run_one(env, name, impl, cfg, sweep, budget)
         gc.collect()  # the run's replay and states go before the next run allocates its own
         rows.append(row)

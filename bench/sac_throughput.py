@@ -67,15 +67,23 @@ def patch_brax() -> None:
         jax.device_put_replicated = _device_put_replicated  # type: ignore[attr-defined]
 
 
-def make_env(name: str) -> Any:
+def make_env(name: str, impl: str = "jax", warp_naconmax: int = 0,
+             warp_njmax: int = 128) -> Any:
+    """The benches' env: ``toy``, or ``cup`` on MJX backend ``impl`` (Warp's contact
+    capacity is for the whole batch, so ``warp_naconmax`` is set per batch size)."""
+    if impl not in ("jax", "warp") or (impl == "warp" and name != "cup"):
+        raise cli.ConfigError(f"--env_impl must be jax, or warp with --env=cup, got {impl!r}")
     if name == "toy":
         from train.toy_envs import PointMassEnv
 
         return PointMassEnv()
     if name == "cup":
-        from mjx_stretch.env import CupPlacementEnv
+        from mjx_stretch.env import CupPlacementEnv, EnvConfig
 
-        return CupPlacementEnv()
+        if impl == "jax":
+            return CupPlacementEnv()
+        return CupPlacementEnv(EnvConfig(impl="warp", warp_naconmax=warp_naconmax,
+                                         warp_njmax=warp_njmax))
     raise cli.ConfigError(f"--env must be cup or toy, got {name!r}")
 
 

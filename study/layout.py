@@ -9,6 +9,7 @@ writes, so a killed stage is redone and a finished one is never redone::
     <paper>/<policy>/              an RLHF run (below)
     <paper>/<family>_p<n>/         the same at a label budget of n pairs (`budget_run`)
     <paper>/assess/<policy>/       assessment.json (eval.assess)               DONE.json
+    <paper>/logs/<run>.log         a run's output when --jobs trains several at once
     <paper>/media/, report.md, report.html, results.json, timing.json
 
     <rlhf run>/rlhf_config.json
@@ -36,6 +37,7 @@ DONE_FILE = "DONE.json"
 BASELINE = "baseline"
 ASSESS = "assess"
 MEDIA = "media"
+LOGS = "logs"
 RESULTS_FILE = "results.json"
 TIMING_FILE = "timing.json"
 REPORT_MD = "report.md"

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -94,6 +95,13 @@ class PaperConfig:
     video_episodes: int = 4  # episodes tiled in each policy's video (of the 4 kept)
     include_scripted: bool = True  # assess the scripted controller as a reference
     render_only: bool = False  # add strips/videos to a finished run, rewrite the report
+    # Runs trained at once, each in a process of its own (`study.parallel`; logs in
+    # <root>/logs/). On one GPU a run at 1024 envs leaves the card idle between its
+    # small kernels, which another run fills; on a CPU the runs share the cores, so 1.
+    jobs: int = 1
+    # Train and assess this one run of the call's plan (a name of `plan`) and stop
+    # before the report: what each --jobs worker is asked to do.
+    only: str = ""
     # Ratings per policy (the paper's panel was ~24 people: Table II shows the first 24
     # beside the whole panel, which the GPU preset makes 200 so differences can show).
     rated_episodes: int = 24
@@ -135,6 +143,14 @@ class PaperConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise cli.ConfigError(f"--{name} must be a finite weight >= 0, got {value}")
+        if self.jobs < 1:
+            raise cli.ConfigError(f"--jobs must be >= 1, got {self.jobs}")
+        if self.only and self.only not in (names := [s.name for s in plan(self)]):
+            raise cli.ConfigError(f"--only={self.only}: not a run of this call's plan "
+                                  f"({', '.join(names)})")
+        if self.only and self.render_only:
+            raise cli.ConfigError("--only trains a run and --render_only trains none: "
+                                  "give one")
         if not 1 <= self.video_episodes <= 4:
             raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
@@ -494,6 +510,125 @@ def assess(assessor: Any, policies: dict[str, Path | None], root: Path,
     return results
 
 
+@dataclasses.dataclass(frozen=True)
+class Step:
+    """One run a call trains: ``name``, made like the TRAIN_ORDER policy ``recipe``,
+    labelled by ``pool`` (a re-run against another pool) at ``pairs`` pairs (a budget
+    run; None: the recipe's own)."""
+    name: str
+    recipe: str
+    pool: str = ""
+    pairs: int | None = None
+
+
+def from_baseline(recipe: str) -> bool:
+    """Whether a policy made by ``recipe`` fine-tunes the baseline."""
+    return recipe in RECIPES and RECIPES[recipe][2]
+
+
+def plan(cfg: PaperConfig) -> list[Step]:
+    """The runs of ``cfg.policies`` in the order a call trains them: the baseline, the
+    rest of TRAIN_ORDER with the online runs last, each re-run against another pool
+    after its variant, then the budget runs (a call cut short by a time limit loses
+    them first)."""
+    wanted = cfg.policy_list
+    todo = [Step(p, p) for p in TRAIN_ORDER[1:] if p in wanted] + [
+        Step(name, cfg.pool_variant, pool) for name, pool in cfg.pool_runs().items()
+        if cfg.pool_variant in wanted]
+    todo = sorted(todo, key=lambda s: s.recipe in ONLINE)
+    for p in cfg.budget_runs():
+        recipe, pairs = recipe_of(p)
+        todo.append(Step(p, recipe, "", pairs))
+    return [Step(layout.BASELINE, layout.BASELINE)] * ("baseline" in wanted) + todo
+
+
+def prerequisites(cfg: PaperConfig, steps: Sequence[Step]) -> dict[str, tuple[str, ...]]:
+    """What each step needs finished first, among ``steps``: a fine-tune needs the
+    baseline, and ours at a budget the paper's run at that budget (whose preferences
+    its round 0 reuses, `run_rlhf`)."""
+    names = {s.name for s in steps}
+    out: dict[str, tuple[str, ...]] = {}
+    for s in steps:
+        needs = [layout.BASELINE] if from_baseline(s.recipe) else []
+        if s.recipe in RECIPES and RECIPES[s.recipe][1] == "finetune" and not s.pool:
+            needs.append(paper_run_at(cfg, s.pairs or cfg.large_pairs))
+        out[s.name] = tuple(n for n in needs if n in names and n != s.name)
+    return out
+
+
+def train_steps(cfg: PaperConfig, root: Path, preset: str, steps: Sequence[Step],
+                runs: dict[str, Path], assessor: Any) -> None:
+    """Train and assess ``steps`` one after another in this process, sharing compiled
+    programs; each is assessed as soon as it exists."""
+    pool_runs = cfg.pool_runs()
+    baseline = runs["baseline"]
+    shared = trainer = (shared_trainer(cfg) if any(s.recipe not in ONLINE for s in steps)
+                        else None)
+    programs: dict[str, Any] = {}
+    for step in steps:
+        name, recipe = step.name, step.recipe
+        if name == layout.BASELINE:
+            runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
+            assess(assessor, {"baseline": baseline}, root)
+            continue
+        if recipe in ONLINE:
+            if name == "online_clone" and not layout.is_done(root / name):
+                # A new online_clone makes a new clone: its old assessment goes.
+                shutil.rmtree(layout.assessment(root, layout.CLONE), ignore_errors=True)
+            run_online(cfg, root, name, programs)
+        else:
+            # Every run (the oracle's too: a learned reward blended to zero, gold
+            # paid) has the same reward class and params: one program. A fine-tune
+            # without a shared program (another SAC config) compiles its own; the
+            # paper's runs keep the one they were given.
+            given = shared if from_baseline(recipe) else trainer
+            _, t = run_rlhf(cfg, root, name, baseline,
+                            fits(given, cfg, sac_config(cfg, recipe)), programs, recipe,
+                            step.pool, step.pairs)
+            # A run with its own SAC config (the oracle's clone term) keeps its
+            # program to itself: the paper's runs after it keep the shared one.
+            if not from_baseline(recipe) and (trainer is None or fits(t, cfg, cfg.rlhf_sac)):
+                trainer = t
+        assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
+        if name == "online_clone" and (runs[layout.CLONE] / rd.CHECKPOINT_DIR).exists():
+            assess(assessor, {layout.CLONE: runs[layout.CLONE]}, root)
+
+
+def train_parallel(cfg: PaperConfig, argv: Sequence[str], root: Path,
+                   steps: Sequence[Step]) -> list[str]:
+    """Train ``steps`` ``cfg.jobs`` at a time, each by this command in a worker process
+    restricted to it (``--only``); a finished one is not started again. Returns the
+    runs that failed (or were not started for a failed prerequisite)."""
+    from study import parallel
+
+    todo = [s for s in steps if not layout.is_done(layout.assessment(root, s.name))]
+    logs = root / layout.LOGS
+    # Workers never preallocate: each would take most of the GPU's memory.
+    env = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false", **os.environ}
+
+    def start(name: str) -> Any:
+        command = [sys.executable, "-m", "study.paper", *argv, f"--only={name}", "--jobs=1"]
+        return parallel.start_process(command, logs / f"{name}.log", env)
+
+    def ended(name: str, outcome: Any) -> None:
+        log = logs / f"{name}.log"
+        lines = log.read_text(errors="replace").splitlines() if log.exists() else []
+        if outcome.status == 0:
+            said = [x for x in lines if x.startswith("[paper] assess")]
+            _log(f"{name}: finished in {outcome.seconds:.0f} s"
+                 + (f" ({said[-1][len('[paper] '):]})" if said else ""))
+        elif outcome.status == parallel.NOT_STARTED:
+            _log(f"{name}: not started, {outcome.why}")
+        else:
+            _log(f"{name}: failed (exit status {outcome.status}) after "
+                 f"{outcome.seconds:.0f} s; the end of {log}:\n" + "\n".join(lines[-15:]))
+
+    _log(f"{len(todo)} runs, {cfg.jobs} at a time, each logged in {logs}/")
+    outcomes = parallel.run([s.name for s in todo], prerequisites(cfg, todo), cfg.jobs,
+                            start, _log, ended)
+    return sorted(n for n, o in outcomes.items() if o.status)
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     values, _ = cli.split_argv(argv)
@@ -518,48 +653,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                               extra_pools=cfg.pool_list))
     # Each policy is assessed as soon as it exists, so a run cut short still reports
     # what it finished (re-running, or --render_only, completes the report).
+    failed: list[str] = []
     if not cfg.render_only:
-        needs_base = any(RECIPES[recipe_of(p)[0]][2] for p in wanted
-                         if recipe_of(p)[0] in RECIPES)
-        if "baseline" not in wanted:
-            runs["baseline"] = baseline = existing_baseline(cfg, root, needed=needs_base)
-        shared = trainer = shared_trainer(cfg)
-        if "baseline" in wanted:
-            runs["baseline"] = baseline = train_baseline(cfg, root, preset, trainer)
-            assess(assessor, {"baseline": baseline}, root)
-        programs: dict[str, Any] = {}
-        # Re-runs against other pools follow their variant: a call that trains it. The
-        # budget runs go last: a call cut short by a time limit loses them first.
-        todo = [(p, p, "", None) for p in TRAIN_ORDER[1:] if p in wanted] + [
-            (name, cfg.pool_variant, pool, None) for name, pool in pool_runs.items()
-            if cfg.pool_variant in wanted]
-        todo = sorted(todo, key=lambda t: t[1] in ONLINE)  # the online runs after the rest
-        for p in cfg.budget_runs():
-            base, pairs = recipe_of(p)
-            todo.append((p, base, "", pairs))
-        for name, recipe, pool, pairs in todo:
-            if recipe in ONLINE:
-                if name == "online_clone" and not layout.is_done(root / name):
-                    # A new online_clone makes a new clone: its old assessment goes.
-                    shutil.rmtree(layout.assessment(root, layout.CLONE), ignore_errors=True)
-                run_online(cfg, root, name, programs)
-            else:
-                # Every run (the oracle's too: a learned reward blended to zero, gold
-                # paid) has the same reward class and params: one program. A fine-tune
-                # without a shared program (another SAC config) compiles its own; the
-                # paper's runs keep the one they were given.
-                from_baseline = RECIPES[recipe][2]
-                given = shared if from_baseline else trainer
-                _, t = run_rlhf(cfg, root, name, baseline,
-                                fits(given, cfg, sac_config(cfg, recipe)), programs, recipe,
-                                pool, pairs)
-                # A run with its own SAC config (the oracle's clone term) keeps its
-                # program to itself: the paper's runs after it keep the shared one.
-                if not from_baseline and (trainer is None or fits(t, cfg, cfg.rlhf_sac)):
-                    trainer = t
-            assess(assessor, {name: final_policy(runs[name])}, root, pool_runs)
-            if name == "online_clone" and (runs[layout.CLONE] / rd.CHECKPOINT_DIR).exists():
-                assess(assessor, {layout.CLONE: runs[layout.CLONE]}, root)
+        steps = plan(cfg)
+        if cfg.only:
+            steps = [s for s in steps if s.name == cfg.only]
+        if not any(s.name == layout.BASELINE for s in steps):
+            runs["baseline"] = existing_baseline(
+                cfg, root, needed=any(from_baseline(s.recipe) for s in steps))
+        if cfg.jobs > 1 and not cfg.only:
+            failed = train_parallel(cfg, argv, root, steps)
+        else:
+            train_steps(cfg, root, preset, steps, runs, assessor)
+    if cfg.only:
+        return {}
     finals = {name: final_policy(run) for name, run in runs.items()}
     policies: dict[str, Path | None] = {
         name: final for name, final in finals.items()
@@ -569,15 +676,23 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     results = assess(assessor, policies, root, pool_runs)
     vers = versions()
     timing = record_call(root, preset, None if cfg.render_only else {
-        "wall_s": time.perf_counter() - t0, "policies": list(wanted), "versions": vers})
+        "wall_s": time.perf_counter() - t0, "policies": list(wanted), "jobs": cfg.jobs,
+        "versions": vers})
     wall = timing["wall_s"]
     if cfg.render or cfg.render_only:
         render_media(cfg, root, results)
     md_path, html_path = write_report(root, cfg, results, runs, wall, preset,
                                       trained_on=timing["calls"], vers=vers)
     _log(f"report: {md_path} and {html_path} ({wall / 60:.1f} min)")
+    if failed:
+        from study.parallel import RunsFailed
+
+        raise RunsFailed(f"{len(failed)} run(s) did not finish: {', '.join(failed)} (their "
+                         f"logs: {root / layout.LOGS}/; the report has the others)")
     return results
 
 
 if __name__ == "__main__":
-    cli.run_main(main, "study.paper", (rd.RunDirError, FileNotFoundError))
+    from study.parallel import RunsFailed
+
+    cli.run_main(main, "study.paper", (rd.RunDirError, FileNotFoundError, RunsFailed))

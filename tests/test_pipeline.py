@@ -277,6 +277,40 @@ def test_rerun_continues_without_retraining(study, tmp_path):
     assert set(results) == POLICIES
 
 
+def test_jobs_run_each_run_in_a_worker_and_report_the_whole(study, tmp_path):
+    """--jobs=2 on a copy whose three assessments are gone (their runs finished, so
+    the workers assess them again without training: the workers' path at little
+    cost): each run in a worker of its own with its log under logs/, two at once,
+    ours_p6 only after rlhf_small (whose labels it reuses), and the parent's report
+    and timing of the whole."""
+    root = tmp_path / "paper"
+    shutil.copytree(study[0], root)
+    redo = ["rlhf_small", "oracle", "ours_p6"]
+    for run in redo:
+        shutil.rmtree(root / layout.ASSESS / run)
+    done = subprocess.run(
+        [sys.executable, "-m", "study.paper", "--preset=cpu", f"--run_root={tmp_path}",
+         "--render=false", "--jobs=2", f"--policies={','.join(redo)}", *TOY],
+        capture_output=True, text=True,
+        cwd=Path(__file__).resolve().parents[1], timeout=1800)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    said = done.stdout.splitlines()
+    started = [x.split(":")[0].split()[-1] for x in said if ": started (" in x]
+    assert sorted(started) == sorted(redo)
+    for run in redo:
+        assert f"[paper] assess {run}:" in (root / layout.LOGS / f"{run}.log").read_text()
+        assert layout.is_done(layout.assessment(root, run))
+    at = {x.split(":")[0].split()[-1] + x.split(":")[1].split()[0]: i
+          for i, x in enumerate(said) if x.startswith("[paper] ") and ":" in x}
+    assert at["ours_p6started"] > at["rlhf_smallfinished"]
+    assert any("started (2 running" in x for x in said)
+    assert not any("started (3 running" in x for x in said)
+    results = json.loads((root / layout.RESULTS_FILE).read_text())["results"]
+    assert set(results) == POLICIES
+    calls = json.loads((root / layout.TIMING_FILE).read_text())["calls"]
+    assert [c["jobs"] for c in calls] == [1, 1, 2]
+
+
 def test_assess_cli_matches_the_study_and_pairs_policies(study, tmp_path):
     """`python -m eval.assess` on the baseline's run gives the study's own assessment
     (same episodes, same raters), and against the scripted controller adds paired tests
