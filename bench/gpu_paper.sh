@@ -11,9 +11,9 @@
 # A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
 # carry it, and call again: the run root is rebuilt from them and what is left is
 # trained (leave --policies out of PAPER_ARGS; the script works it out). Then, on a CPU
-# machine, for strips, videos and the report:
-#   mkdir -p R && for f in .paper_state/*.tgz; do tar xzf $f -C R; done
-#   python -m study.paper --preset=gpu --run_root=R --render_only=true
+# machine, the report with strips and videos, as a results folder to commit at once
+# (files outside the working tree do not outlive the machine):
+#   python -m bench.land_paper --returned=FILES_AT[,FILES_AT...] --out=results/NAME
 set -u
 # A wrapper that installed them already (bench/gpu_clone_oracle.sh) sets SITE_READY.
 [ -n "${SITE_READY:-}" ] || pip install -q --no-deps --target /tmp/site .wheels/*.whl 2>&1 \

@@ -32,7 +32,8 @@
 # Stage "profile" (either WORK): bench.profile_sac on Warp at the GPU preset
 #   (PROFILE_ARGS), profile.json; its trace comes back as trace.tgz when under 15 MB.
 # The work takes its settings (WORK, STAGES and the rest) from the call that starts it.
-# $OUT gets warp.log and the JSON written so far (WORK=paper: the archives above);
+# $OUT gets warp.log and the JSON written so far (WORK=paper: the archives above; land
+# them with `python -m bench.land_paper` and commit before the next call);
 # DONE when all stages ended, FAILED (with the reason)
 # when warp-lang's pieces did not match, a paper stage failed, or the work died.
 set -u -o pipefail
