@@ -37,7 +37,8 @@ def _run(cache: Path, run_root: Path, preset: str, args: list[str]) -> dict:
     first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
     last = json.loads((run / "eval.json").read_text())
     size = sum(f.stat().st_size for f in cache.rglob("*") if f.is_file())
-    return {"compile_s": first.get("time/compile_s"), "first_eval_s": first["walltime"],
+    return {"compile_s": first.get("time/compile_s"), "lower_s": first.get("time/lower_s"),
+            "first_eval_s": first["walltime"],
             "process_s": wall, "success": last.get("success_rate"),
             "cache_mb": size / 2**20}
 
@@ -56,10 +57,11 @@ def main(argv: list[str]) -> None:
 
     device = jax.devices()[0].device_kind
     print(f"device: {device}; study.baseline --preset={preset} {' '.join(args)}")
-    print("| cache | compile s | first evaluation s | process s | cache MB |")
-    print("|---|---|---|---|---|")
+    print("| cache | compile s | of it tracing and lowering s | first evaluation s "
+          "| process s | cache MB |")
+    print("|---|---|---|---|---|---|")
     for name, r in rows.items():
-        print(f"| {name} | {r['compile_s']:.1f} | {r['first_eval_s']:.1f} | "
+        print(f"| {name} | {r['compile_s']:.1f} | {r['lower_s']:.1f} | {r['first_eval_s']:.1f} | "
               f"{r['process_s']:.1f} | {r['cache_mb']:.0f} |")
     if "out" in opts:
         io.write_json(opts["out"], {"device": device, "preset": preset, "args": args,

@@ -304,6 +304,9 @@ def train(
             _watch(rec, history, watch_key, watch_window, verbose)
             rec["walltime"] = time.perf_counter() - t_start
             rec["time/compile_s"] = compile_s
+            # Of it, tracing and lowering in Python (what ahead-of-time export would skip).
+            rec["time/lower_s"] = sum(trainer.compile_times.get(n, (0.0, 0.0))[0]
+                                      for n in ("init", "epoch", "evaluate"))
             history.append(rec)
             if log_path is not None:
                 rd.append_metrics(log_path, rec)

@@ -111,6 +111,9 @@ class Trainer:
     # run starts with (`SACConfig.pretrain_updates`); None when the config has none.
     pretrain: Callable[[RunState, PyTree], tuple[RunState, dict[str, Any]]] | None = None
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    # Seconds each compiled program spent tracing and lowering (Python; a persistent
+    # cache does not skip it) and in XLA (or reading the cache), per program name.
+    compile_times: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def num_epochs(self) -> int:
@@ -141,8 +144,13 @@ class Trainer:
         sig = _signature(name, args)
         if sig not in self._compiled:
             t0 = time.perf_counter()
-            self._compiled[sig] = getattr(self, name).lower(*args).compile()
-            return self._compiled[sig], time.perf_counter() - t0
+            lowered = getattr(self, name).lower(*args)
+            t1 = time.perf_counter()
+            self._compiled[sig] = lowered.compile()
+            t2 = time.perf_counter()
+            lower_s, xla_s = self.compile_times.get(name, (0.0, 0.0))
+            self.compile_times[name] = (lower_s + t1 - t0, xla_s + t2 - t1)
+            return self._compiled[sig], t2 - t0
         return self._compiled[sig], 0.0
 
     def precompile(self, reward_params: PyTree) -> float:
