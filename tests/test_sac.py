@@ -177,6 +177,9 @@ def test_run_dir_contents(tiny_run):
     assert desc["env_type"] == "train.toy_envs:PointMassEnv"
     records = rd.read_metrics(run)
     assert [r["epoch"] for r in records] == [0, 1, 2, 3, 4]
+    # Compilation, of it tracing and lowering (ahead of time, so it precedes the evaluation).
+    first = records[0]
+    assert 0 < first["time/lower_s"] < first["time/compile_s"] < first["walltime"]
     last = records[-1]
     for key in ("loss/critic", "loss/actor", "loss/alpha", "alpha", "train/sps",
                 "train/reward", "train/reward/dist", "train/reward/action", "train/success",
