@@ -18,7 +18,8 @@
 #      timed to 90% and 95% success on Warp, then on JAX (sweep_warp.json, sweep_jax.json;
 #      SAC_IMPLS picks the backends).
 #   STAGES (default "jax warp learned sac") picks stages: STAGES=sac SAC_IMPLS=warp
-#   SAC_RUNS="..." runs a sweep on Warp alone.
+#   SAC_RUNS="..." runs a sweep on Warp alone; SAC_WARM=1 runs each sweep again on the
+#   compilation cache the first filled; EVAL_EVERY sets how often a run is evaluated.
 # WORK=paper (STAGES default "paper"; e.g. STAGES="profile paper" profiles SAC's step on
 #   Warp first, "warp learned paper" checks the env): `make paper PRESET=gpu` on Warp
 #   (--env.impl=warp, contact capacity NACONMAX) through bench/gpu_paper.sh (no
@@ -114,13 +115,16 @@ sys.exit(0 if any(r["impl"] == "warp" and r.get("finite") for r in rows) else 1)
 EOF
   }; then
     export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_sac   # cold: compilation is in the time
+    # SAC_WARM=1: each sweep again on the cache the first filled (sweep_<impl>_warm.json).
     for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
-      stage "3: SAC on $impl"
-      n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
-      timeout $(( (${SAC_BUDGET_S:-300} + 60) * n_runs )) python -m bench.sac_sweep --env_impl=$impl \
-        --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
-        --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
-        --out=$work/sweep_$impl.json 2>&1 | grep --line-buffered -v -i "import warp"
+      for pass in "" ${SAC_WARM:+_warm}; do
+        stage "3: SAC on $impl${pass:+, warm cache}"
+        n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
+        timeout $(( (${SAC_BUDGET_S:-300} + 60) * n_runs )) python -m bench.sac_sweep --env_impl=$impl \
+          --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
+          --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
+          --out=$work/sweep_$impl$pass.json 2>&1 | grep --line-buffered -v -i "import warp"
+      done
     done
   else
     stage "3: no SAC (not in STAGES, or Warp stepped no env)"
