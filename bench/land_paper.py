@@ -231,7 +231,8 @@ def land(cfg: LandConfig) -> Path:
                     io.write_text(dest / layout.LOGS / path.name,
                                   _tail(path.read_text(errors="replace"), cfg.log_tail))
                 kept.append(f"{layout.LOGS}/ ({len(workers)} workers' logs)")
-            extra = sorted({p.name for f in folders for p in f.glob("*.json")})
+            # The calls' own JSON (the profile's, a bench's); the study's are rendered above.
+            extra = sorted({p.name for f in folders for p in f.glob("*.json")} - set(REPORT_FILES))
             for name in extra:
                 shutil.copy2(newest(folders, name), dest / name)
             timing = (json.loads((root / layout.TIMING_FILE).read_text())
