@@ -6,7 +6,8 @@
 Runs ``python -m study.baseline`` twice in fresh processes on one new, empty cache
 directory: the first run fills it (cold), the second finds every program (warm).
 Reported per run, from the run's own metrics.jsonl: the compile time the loop
-measured, the time to the first evaluation (the step-0 record), the whole process's
+measured and of it the tracing and lowering in Python (what the cache cannot skip), the
+time to the first evaluation (the step-0 record), the whole process's
 wall-clock, and the cache's size.
 """
 
@@ -61,8 +62,8 @@ def main(argv: list[str]) -> None:
           "| process s | cache MB |")
     print("|---|---|---|---|---|---|")
     for name, r in rows.items():
-        print(f"| {name} | {r['compile_s']:.1f} | {r['lower_s']:.1f} | {r['first_eval_s']:.1f} | "
-              f"{r['process_s']:.1f} | {r['cache_mb']:.0f} |")
+        print(f"| {name} | {r['compile_s']:.1f} | {r.get('lower_s') or 0:.1f} | "
+              f"{r['first_eval_s']:.1f} | {r['process_s']:.1f} | {r['cache_mb']:.0f} |")
     if "out" in opts:
         io.write_json(opts["out"], {"device": device, "preset": preset, "args": args,
                                     "runs": rows})

@@ -115,15 +115,20 @@ sys.exit(0 if any(r["impl"] == "warp" and r.get("finite") for r in rows) else 1)
 EOF
   }; then
     export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_sac   # cold: compilation is in the time
-    # SAC_WARM=1: each sweep again on the cache the first filled (sweep_<impl>_warm.json).
+    # SAC_WARM=1: each sweep again on the cache the first filled (sweep_<impl>_warm.json),
+    # if the first ended well; the first pass starts from an empty cache on every machine.
+    passes=""; [ "${SAC_WARM:-0}" = 1 ] && passes="_warm"
     for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
-      for pass in "" ${SAC_WARM:+_warm}; do
+      rm -rf "$JAX_COMPILATION_CACHE_DIR"
+      for pass in "" $passes; do
+        [ -n "$pass" ] && [ "${sweep_rc:-1}" != 0 ] && { echo "no warm pass: the cold one failed"; continue; }
         stage "3: SAC on $impl${pass:+, warm cache}"
         n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
         timeout $(( (${SAC_BUDGET_S:-300} + 60) * n_runs )) python -m bench.sac_sweep --env_impl=$impl \
           --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
           --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
           --out=$work/sweep_$impl$pass.json 2>&1 | grep --line-buffered -v -i "import warp"
+        sweep_rc=${PIPESTATUS[0]}
       done
     done
   else

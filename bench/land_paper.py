@@ -29,21 +29,26 @@ working tree when this machine does: land a call's files, then commit, before th
 
 from __future__ import annotations
 
+import ctypes.util
 import dataclasses
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
 import tarfile
 import tempfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from common import cli, io
 from study import layout
+
+REPO = Path(__file__).resolve().parents[1]
 
 ARCHIVE = "paper_gpu.tgz"
 DEVICE_LOGS = ("warp.log", "paper.log")
@@ -63,6 +68,9 @@ class LandConfig:
     """The study's run root inside the archive (`bench/gpu_paper.sh` keeps ``paper``)."""
     study_preset: str = "gpu"
     """The study's preset, for rendering the report again."""
+    study_args: str = ""
+    """More of the study's flags for the render, as the device ran it where they shape the
+    report (``--pools=reweighted,bpref``); the env backend stays this machine's."""
     render: bool = True
     """Make strips, videos and the report on this machine (needs ``MUJOCO_GL=egl``);
     off, the report as the device wrote it is kept."""
@@ -103,23 +111,52 @@ def check(cfg: LandConfig) -> list[Path]:
     if newest(folders, ARCHIVE) is None:
         raise cli.ConfigError(f"--returned: no {ARCHIVE} in {', '.join(map(str, folders))}")
     out = Path(cfg.out)
-    if out.exists():
+    if os.path.lexists(out):
         raise cli.ConfigError(f"--out: {out} exists; land into a new folder (nothing is replaced)")
+    parent = next((p for p in out.absolute().parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise cli.ConfigError(f"--out: {parent} is a file, not a folder")
+    if cfg.render and os.environ.get("MUJOCO_GL", "egl") == "egl" \
+            and ctypes.util.find_library("EGL") is None:
+        raise cli.ConfigError("--render: this machine has no libEGL for MuJoCo's renderer; "
+                              "pass --render=false to keep the device's report")
+    # Every call returns the records as they stand, so a newer archive holds every
+    # assessment an older one did; one that lacks some is a call that lost the state.
+    done = [(a, _assessed(a, cfg.run_name)) for f in folders if (a := f / ARCHIVE).is_file()]
+    for (old, had), (new, has) in zip(done, done[1:], strict=False):
+        if had - has:
+            raise cli.ConfigError(f"{new} lacks assessments {old} holds "
+                                  f"({', '.join(sorted(had - has))}): was .paper_state carried?")
     return folders
 
 
+def _assessed(archive: Path, run_name: str) -> set[str]:
+    """The policies an archive holds finished assessments of."""
+    pattern = re.compile(rf"^(?:\./)?{re.escape(run_name)}/{layout.ASSESS}/([^/]+)/"
+                         rf"{re.escape(layout.DONE_FILE)}$")
+    try:
+        with tarfile.open(archive) as tar:
+            return {m[1] for n in tar.getnames() if (m := pattern.match(n))}
+    except (tarfile.TarError, EOFError, zlib.error, OSError) as e:
+        raise cli.ConfigError(f"{archive}: not a readable archive ({e})") from None
+
+
 def _extract(archive: Path, into: Path, run_name: str) -> Path:
-    with tarfile.open(archive) as tar:
-        tar.extractall(into, filter="data")
+    try:
+        with tarfile.open(archive) as tar:
+            tar.extractall(into, filter="data")
+    except (tarfile.TarError, EOFError, zlib.error, OSError) as e:
+        raise cli.ConfigError(f"{archive}: cannot unpack ({e})") from None
     root = into / run_name
     if not (root / layout.RESULTS_FILE).is_file() and not (root / layout.ASSESS).is_dir():
         raise cli.ConfigError(f"{archive} holds no study run under {run_name}/")
     return into
 
 
-def _render(run_root: Path, preset: str) -> None:
-    cmd = [sys.executable, "-m", "study.paper", f"--preset={preset}",
-           f"--run_root={run_root}", "--render_only=true"]
+def _render(run_root: Path, cfg: LandConfig) -> None:
+    cmd = [sys.executable, "-m", "study.paper", f"--preset={cfg.study_preset}",
+           f"--run_root={run_root}", f"--name={cfg.run_name}", "--render_only=true",
+           *shlex.split(cfg.study_args)]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     print("rendering:", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, env=env)
@@ -140,6 +177,15 @@ def _kept_media(media: Path, policies: Sequence[str], videos: Sequence[str]) -> 
     return keep
 
 
+def _log_copies(folders: Sequence[Path], name: str) -> list[tuple[Path, str]]:
+    """Each call's copy of log ``name`` that a later copy does not contain from its start
+    (a call on the same machine returns the whole log so far; a new machine starts anew)."""
+    copies = [(f / name, (f / name).read_text(errors="replace"))
+              for f in folders if (f / name).is_file()]
+    return [(p, t) for i, (p, t) in enumerate(copies)
+            if i + 1 == len(copies) or not copies[i + 1][1].startswith(t)]
+
+
 def _tail(text: str, lines: int) -> str:
     rows = text.splitlines()
     if len(rows) <= lines:
@@ -150,7 +196,7 @@ def _tail(text: str, lines: int) -> str:
 def _shown(path: Path) -> str:
     """``path`` as the README names its sources: from the repository root when inside it."""
     try:
-        return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
+        return path.resolve().relative_to(REPO).as_posix()
     except ValueError:
         return path.resolve().as_posix()
 
@@ -179,10 +225,13 @@ def readme(name: str, timing: dict[str, Any], log: str, kept: Sequence[str],
              f" `mujoco-mjx {versions.get('mujoco-mjx', '?')}`,"
              f" `python {versions.get('python', '?')}`; commit `{commit}`.", "",
              "The study's calls (`timing.json`; wall-clock inside the study):", "",
-             "| call | policies | runs at a time | wall-clock s |", "|---|---|---|---|"]
+             "| call | device | policies | runs at a time | wall-clock s |",
+             "|---|---|---|---|---|"]
     for i, call in enumerate(calls, 1):
         policies = ", ".join(call.get("policies") or []) or "render only"
-        lines.append(f"| {i} | {policies} | {call.get('jobs', 1)} | {call.get('wall_s', 0):.1f} |")
+        wall = call.get("wall_s")
+        lines.append(f"| {i} | {(call.get('versions') or {}).get('device', '?')} | {policies} "
+                     f"| {call.get('jobs', 1)} | {'?' if wall is None else f'{wall:.1f}'} |")
     lines += ["", "The tables: [`report.md`](report.md). Kept: " + ", ".join(
         f"`{k}`" for k in kept) + (", " + ", ".join(f"`{j}`" for j in extra_json)
                                    if extra_json else "") + "."]
@@ -201,7 +250,7 @@ def land(cfg: LandConfig) -> Path:
         runs = _extract(newest(folders, ARCHIVE), Path(tmp), cfg.run_name)
         root = runs / cfg.run_name
         if cfg.render:
-            _render(runs, cfg.study_preset)
+            _render(runs, cfg)
 
         def fill(dest: Path) -> None:
             kept = []
@@ -216,11 +265,8 @@ def land(cfg: LandConfig) -> Path:
                 for path in media:
                     shutil.copy2(path, dest / layout.MEDIA / path.name)
                 kept.append(f"{layout.MEDIA}/ ({len(media)} files)")
-            log = ""
-            for name in DEVICE_LOGS:
-                path = newest(folders, name)
-                if path:
-                    log += f"==> {name} <==\n{path.read_text(errors='replace')}\n"
+            log = "".join(f"==> {path} <==\n{text}\n" for name in DEVICE_LOGS
+                          for path, text in _log_copies(folders, name))
             if log:
                 io.write_text(dest / "gpu_log.txt", log)
                 kept.append("gpu_log.txt")
@@ -235,8 +281,10 @@ def land(cfg: LandConfig) -> Path:
             extra = sorted({p.name for f in folders for p in f.glob("*.json")} - set(REPORT_FILES))
             for name in extra:
                 shutil.copy2(newest(folders, name), dest / name)
-            timing = (json.loads((root / layout.TIMING_FILE).read_text())
-                      if (root / layout.TIMING_FILE).is_file() else {})
+            try:
+                timing = json.loads((root / layout.TIMING_FILE).read_text())
+            except (OSError, ValueError):
+                timing = {}  # a study cut before its first call ended has none
             io.write_text(dest / "README.md", readme(
                 _shown(out), timing, log, kept, extra, cfg.commit or _head_commit(),
                 cfg.render))

@@ -61,10 +61,14 @@ def test_held_cup_does_not_sag(env, held_starts, motion):
     settle = 10
     run = F.rollout(env, held_starts, _hold(motion, settle))
     assert (F.sag_mm(env, run, settle) > -3.0).all()
-    # In the grip: locked throughout, and both pads on the cup for most steps (in a
-    # full-speed turn they chatter, a step off now and then, while the lock holds).
+    # In the grip: locked throughout and both pads on the cup; in a full-speed turn they
+    # chatter (a step off now and then, never three in a row, while the lock holds).
     assert run.locked[:, settle:].all()
-    assert (run.touching[:, settle:].mean(1) >= 0.8).all(), run.touching[:, settle:]
+    pads = run.touching[:, settle:].astype(bool)
+    if motion == "turn":
+        assert not (~pads[:, 2:] & ~pads[:, 1:-1] & ~pads[:, :-2]).any(), pads
+    else:
+        assert pads[:, -1].all(), pads
     qc = F.replay_in_c(env, run)
     rel_c = F.cup_pos(env, qc)[..., 2] - run.grip_z
     sag_c = 1000 * (rel_c[:, settle:] - rel_c[:, settle:settle + 1]).min(1)

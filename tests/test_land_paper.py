@@ -73,7 +73,8 @@ def test_lands_the_newest_records_and_keeps_the_named_media(tmp_path):
     assert "== all done at 1400 s" in gpu_log and "[paper] done" in gpu_log
     readme = (out / "README.md").read_text()
     assert "driver `580.178.04`" in readme and "commit `abc1234`" in readme
-    assert "| 1 | baseline, ours | 3 | 254.2 |" in readme
+    assert "| 1 | NVIDIA H100 80GB HBM3 | baseline, ours | 3 | 254.2 |" in readme
+    assert "| 2 | ? | online_clone | 3 | 566.4 |" in readme
     _check("landed README", readme)  # every number it reports is in its sources
 
 
@@ -95,4 +96,33 @@ def test_bad_input_is_one_line_and_nothing_is_replaced(tmp_path, capsys):
         _land(f"--returned={first},{second}", f"--out={tmp_path / 'new'}")
     with pytest.raises(land_paper.cli.ConfigError, match="is not a folder"):
         _land(f"--returned={tmp_path / 'missing'}", f"--out={tmp_path / 'new'}")
+    assert not (tmp_path / "new").exists()
+
+
+def test_renders_with_the_study_s_name_and_args_and_keeps_every_machine_s_log(
+        tmp_path, monkeypatch):
+    first, second = _returned(tmp_path)
+    (first / "warp.log").write_text("an earlier machine's log\n")  # not the start of the next
+    calls = []
+    monkeypatch.setattr(land_paper.subprocess, "run", lambda cmd, **kw: calls.append(cmd))
+    monkeypatch.setattr(land_paper.ctypes.util, "find_library", lambda name: f"lib{name}.so")
+    out = tmp_path / "landed"
+    land_paper.main([f"--returned={first},{second}", f"--out={out}", "--render=true", "--commit=c",
+                     "--study_args=--pools=reweighted,bpref"])
+    (cmd,) = calls
+    assert cmd[-3:] == ["--name=paper", "--render_only=true", "--pools=reweighted,bpref"]
+    log = (out / "gpu_log.txt").read_text()
+    assert "an earlier machine's log" in log and "== all done at 1400 s" in log
+    assert log.count("==> ") == 3  # both warp.log copies and the one paper.log
+
+
+def test_refuses_an_archive_that_lost_what_an_older_one_held(tmp_path):
+    first, second = _returned(tmp_path)
+    _archive(first, {"results.json": "{}", "assess/baseline/DONE.json": "{}",
+                     "assess/ours/DONE.json": "{}"})
+    with pytest.raises(land_paper.cli.ConfigError, match=r"lacks assessments .*\(ours\)"):
+        _land(f"--returned={first},{second}", f"--out={tmp_path / 'new'}")
+    (second / land_paper.ARCHIVE).write_bytes(b"not a tar")
+    with pytest.raises(land_paper.cli.ConfigError, match="not a readable archive"):
+        _land(f"--returned={second}", f"--out={tmp_path / 'new'}")
     assert not (tmp_path / "new").exists()

@@ -206,6 +206,9 @@ def test_resume_continues_exactly_and_refuses_mismatch(tiny_run, tmp_path):
         sac.train(env, cfg, run, trainer=trainer, verbose=False, progress_fn=kill_after_epoch_3)
     assert rd.Checkpoints(run, read_only=True).latest_step() == 512  # epoch 2's
     assert [r["epoch"] for r in rd.read_metrics(run)] == [0, 1, 2, 3]
+    # The reused trainer compiled nothing new, so nothing was traced for this run either.
+    first = rd.read_metrics(run)[0]
+    assert first["time/compile_s"] == 0.0 and first["time/lower_s"] == 0.0
 
     # A changed field is refused, naming it, before anything is touched.
     other = dataclasses.replace(cfg, batch_size=16, learning_rate=1e-3)

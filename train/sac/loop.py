@@ -59,6 +59,11 @@ class TrainResult:
     state: RunState | None = dataclasses.field(default=None, repr=False)
 
 
+def _lower_s(trainer: Trainer) -> float:
+    """Seconds the trainer's init, epoch and evaluation programs spent tracing and lowering."""
+    return sum(trainer.compile_times.get(n, (0.0, 0.0))[0] for n in ("init", "epoch", "evaluate"))
+
+
 def run_description(env: Any, config: SACConfig, extra: Mapping[str, Any] | None) -> dict:
     return {"format_version": rd.FORMAT_VERSION, "sac": dataclasses.asdict(config),
             **rd.env_description(env), "extra": dict(extra or {})}
@@ -257,6 +262,7 @@ def train(
     # From here on orbax holds threads: every exit (NaN, a kill via progress_fn, a failed
     # restore or compile) closes them.
     try:
+        lowered_before = _lower_s(trainer)  # a reused trainer has compiled already
         compile_s = trainer.precompile(reward_params)
         init_fn, _ = trainer.compiled("init", jax.random.PRNGKey(cfg.seed), reward_params)
         state = init_fn(jax.random.PRNGKey(cfg.seed), reward_params)
@@ -305,8 +311,7 @@ def train(
             rec["walltime"] = time.perf_counter() - t_start
             rec["time/compile_s"] = compile_s
             # Of it, tracing and lowering in Python (what ahead-of-time export would skip).
-            rec["time/lower_s"] = sum(trainer.compile_times.get(n, (0.0, 0.0))[0]
-                                      for n in ("init", "epoch", "evaluate"))
+            rec["time/lower_s"] = _lower_s(trainer) - lowered_before
             history.append(rec)
             if log_path is not None:
                 rd.append_metrics(log_path, rec)
