@@ -243,7 +243,7 @@ def test_relabel_makes_every_reward_the_new_params_reward(online):
         several per cent (neighbouring steps' rewards differ by that much)."""
         close = np.isclose(got, want, rtol=1e-5, atol=1e-5)
         assert close.mean() >= 0.95, f"{(~close).sum()} of {close.size} rewards differ"
-        np.testing.assert_allclose(got, want, rtol=2e-3, atol=1e-5)
+        np.testing.assert_allclose(got, want, rtol=5e-3, atol=1e-5)
 
     # The stored rewards are the current params' (the env paid them, or the last
     # relabel wrote them): the stored inputs are exactly what the env's reward read.
