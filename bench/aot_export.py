@@ -1,6 +1,6 @@
 """Would ahead-of-time export pay? SAC's epoch program traced anew against loaded.
 
-    python -m bench.aot_export [--preset=cpu] [--out=aot.json]
+    python -m bench.aot_export [--preset=cpu] [--env=cup|toy] [--out=aot.json]
 
 A warm compilation cache skips XLA but not the tracing and lowering in Python
 (`time/lower_s`). `jax.export` serialises a lowered program, so a later process
@@ -8,7 +8,8 @@ could load it instead of tracing. Each row is a fresh process on one new cache
 directory: ``traced`` lowers the trainer's epoch program from Python and compiles it,
 ``loaded`` deserialises the exported program and compiles that; each runs twice, the
 second on the cache the first filled (the warm rows are the comparison). The program
-is the cup env's on the JAX backend (Warp's FFI calls are outside what export takes).
+is the cup env's on the JAX backend (Warp's FFI calls are outside what export takes);
+``--env=toy --preset=tiny`` runs in seconds (the test's check).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 from common import io
 
 
-def _child(mode: str, preset: str, blob: Path) -> dict[str, float]:
+def _child(mode: str, preset: str, env_name: str, blob: Path) -> dict[str, float]:
     """One measurement in this process: build the trainer, then lower and compile."""
     import jax
     from jax import export
@@ -37,7 +38,12 @@ def _child(mode: str, preset: str, blob: Path) -> dict[str, float]:
 
     cli.enable_compile_cache()
     t0 = time.perf_counter()
-    env = CupPlacementEnv(EnvConfig())
+    if env_name == "toy":
+        from train.toy_envs import PointMassEnv
+
+        env = PointMassEnv()
+    else:
+        env = CupPlacementEnv(EnvConfig())
     trainer = sac.make_trainer(env, sac.PRESETS[preset]())
     params = ro.reward_params_of(env)
     flat, tree = jax.tree.flatten((trainer.abstract_state, params))
@@ -60,9 +66,11 @@ def _child(mode: str, preset: str, blob: Path) -> dict[str, float]:
 def main(argv: Sequence[str]) -> None:
     opts = dict(a[2:].split("=", 1) for a in argv if a.startswith("--") and "=" in a)
     if "child" in opts:
-        print(json.dumps(_child(opts["child"], opts["preset"], Path(opts["blob"]))))
+        print(json.dumps(_child(opts["child"], opts["preset"], opts["env"], Path(opts["blob"]))))
         return
-    preset = opts.get("preset", "cpu")
+    preset, env_name = opts.get("preset", "cpu"), opts.get("env", "cup")
+    if env_name not in ("cup", "toy"):
+        raise SystemExit(f"bench.aot_export: --env must be cup or toy, got {env_name!r}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": f"{tmp}/cache"}
@@ -70,21 +78,23 @@ def main(argv: Sequence[str]) -> None:
                             ("loaded", "warm")):
             out = subprocess.run(
                 [sys.executable, "-m", "bench.aot_export", f"--child={mode}",
-                 f"--preset={preset}", f"--blob={tmp}/epoch.exported"],
+                 f"--preset={preset}", f"--env={env_name}", f"--blob={tmp}/epoch.exported"],
                 env=env, capture_output=True, text=True)
             if out.returncode:
                 raise SystemExit(f"bench.aot_export: the {mode} run failed:\n{out.stderr[-2000:]}")
             rows.append({"program": mode, "cache": cache,
                          **json.loads(out.stdout.strip().splitlines()[-1])})
         size = Path(f"{tmp}/epoch.exported").stat().st_size
-    print(f"SAC's epoch program, cup env, --preset={preset}; exported: {size / 2**20:.1f} MiB")
+    print(f"SAC's epoch program, {env_name} env, --preset={preset}; "
+          f"exported: {size / 2**20:.1f} MiB")
     print("| program | cache | trainer built s | tracing and lowering s | compile s | both s |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['program']} | {r['cache']} | {r['trainer_s']:.1f} | {r['lower_s']:.1f} | "
               f"{r['compile_s']:.1f} | {r['lower_s'] + r['compile_s']:.1f} |")
     if "out" in opts:
-        io.write_json(opts["out"], {"preset": preset, "exported_bytes": size, "rows": rows})
+        io.write_json(opts["out"], {"preset": preset, "env": env_name, "exported_bytes": size,
+                                    "rows": rows})
 
 
 if __name__ == "__main__":

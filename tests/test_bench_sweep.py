@@ -114,3 +114,18 @@ def test_profile_of_a_tiny_run(tmp_path):
     assert {"replay (insert, sample)", "optimiser (Adam)"} <= stages, stages
     assert "jit_epoch" in {r["program"] for r in costs["rows"]}
     assert json.loads(out.read_text())["run"]["steps_per_epoch"] == 8
+
+
+def test_aot_export_loads_what_it_exported(tmp_path):
+    """bench.aot_export at toy size: the epoch program exported by one process loads and
+    compiles in fresh ones, cold and warm (the times are the bench's, not checked here)."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "aot.json"
+    subprocess.run([sys.executable, "-m", "bench.aot_export", "--env=toy", "--preset=tiny",
+                    f"--out={out}"], check=True, capture_output=True, text=True)
+    rows = {(r["program"], r["cache"]): r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {(p, c) for p in ("traced", "loaded") for c in ("cold", "warm")}
+    assert all(r["compile_s"] > 0 and r["lower_s"] >= 0 for r in rows.values())
