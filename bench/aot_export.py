@@ -31,19 +31,14 @@ def _child(mode: str, preset: str, env_name: str, blob: Path) -> dict[str, float
     import jax
     from jax import export
 
+    from bench.sac_throughput import make_env
     from common import cli
     from mjx_stretch import rollout as ro
-    from mjx_stretch.env import CupPlacementEnv, EnvConfig
     from train import sac
 
     cli.enable_compile_cache()
     t0 = time.perf_counter()
-    if env_name == "toy":
-        from train.toy_envs import PointMassEnv
-
-        env = PointMassEnv()
-    else:
-        env = CupPlacementEnv(EnvConfig())
+    env = make_env(env_name)
     trainer = sac.make_trainer(env, sac.PRESETS[preset]())
     params = ro.reward_params_of(env)
     flat, tree = jax.tree.flatten((trainer.abstract_state, params))

@@ -61,7 +61,7 @@ class TrainResult:
 
 def _lower_s(trainer: Trainer) -> float:
     """Seconds the trainer's init, epoch and evaluation programs spent tracing and lowering."""
-    return sum(trainer.compile_times.get(n, (0.0, 0.0))[0] for n in ("init", "epoch", "evaluate"))
+    return sum(trainer.lower_times.get(n, 0.0) for n in ("init", "epoch", "evaluate"))
 
 
 def run_description(env: Any, config: SACConfig, extra: Mapping[str, Any] | None) -> dict:

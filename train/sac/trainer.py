@@ -111,9 +111,9 @@ class Trainer:
     # run starts with (`SACConfig.pretrain_updates`); None when the config has none.
     pretrain: Callable[[RunState, PyTree], tuple[RunState, dict[str, Any]]] | None = None
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
-    # Seconds each compiled program spent tracing and lowering (Python; a persistent
-    # cache does not skip it) and in XLA (or reading the cache), per program name.
-    compile_times: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    # Seconds each program (by name) spent tracing and lowering in Python, the part of
+    # compiling that a persistent cache does not skip.
+    lower_times: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def num_epochs(self) -> int:
@@ -147,10 +147,8 @@ class Trainer:
             lowered = getattr(self, name).lower(*args)
             t1 = time.perf_counter()
             self._compiled[sig] = lowered.compile()
-            t2 = time.perf_counter()
-            lower_s, xla_s = self.compile_times.get(name, (0.0, 0.0))
-            self.compile_times[name] = (lower_s + t1 - t0, xla_s + t2 - t1)
-            return self._compiled[sig], t2 - t0
+            self.lower_times[name] = self.lower_times.get(name, 0.0) + t1 - t0
+            return self._compiled[sig], time.perf_counter() - t0
         return self._compiled[sig], 0.0
 
     def precompile(self, reward_params: PyTree) -> float:
