@@ -118,12 +118,12 @@ EOF
     # SAC_WARM=1: each sweep again on the cache the first filled (sweep_<impl>_warm.json),
     # if the first ended well; the first pass starts from an empty cache on every machine.
     passes=""; [ "${SAC_WARM:-0}" = 1 ] && passes="_warm"
+    n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
     for impl in $(echo "${SAC_IMPLS-warp,jax}" | tr , ' '); do
       rm -rf "$JAX_COMPILATION_CACHE_DIR"
       for pass in "" $passes; do
         [ -n "$pass" ] && [ "${sweep_rc:-1}" != 0 ] && { echo "no warm pass: the cold one failed"; continue; }
         stage "3: SAC on $impl${pass:+, warm cache}"
-        n_runs=$(echo "${SAC_RUNS:-base}" | tr ';' '\n' | grep -c .)
         timeout $(( (${SAC_BUDGET_S:-300} + 60) * n_runs )) python -m bench.sac_sweep --env_impl=$impl \
           --runs="${SAC_RUNS:-base}" --budget_s=${SAC_BUDGET_S:-300} \
           --eval_every_steps=${EVAL_EVERY:-500000} --eval_episodes=1000 \
