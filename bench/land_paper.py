@@ -55,6 +55,8 @@ DEVICE_LOGS = ("warp.log", "paper.log")
 # What the study writes at its run root that the results folder keeps.
 REPORT_FILES = (layout.REPORT_MD, layout.REPORT_HTML, layout.RESULTS_FILE, layout.TIMING_FILE)
 # The driver as nvidia-smi's csv query prints it: "NVIDIA H100 80GB HBM3, 580.178.04, ...".
+# What reading a truncated or corrupt archive raises.
+_UNREADABLE = (tarfile.TarError, EOFError, zlib.error, OSError)
 DRIVER_LINE = re.compile(r"^(NVIDIA [^,]+), (\d+\.\d+(?:\.\d+)?)\b", re.M)
 
 
@@ -137,7 +139,7 @@ def _assessed(archive: Path, run_name: str) -> set[str]:
     try:
         with tarfile.open(archive) as tar:
             return {m[1] for n in tar.getnames() if (m := pattern.match(n))}
-    except (tarfile.TarError, EOFError, zlib.error, OSError) as e:
+    except _UNREADABLE as e:
         raise cli.ConfigError(f"{archive}: not a readable archive ({e})") from None
 
 
@@ -145,7 +147,7 @@ def _extract(archive: Path, into: Path, run_name: str) -> Path:
     try:
         with tarfile.open(archive) as tar:
             tar.extractall(into, filter="data")
-    except (tarfile.TarError, EOFError, zlib.error, OSError) as e:
+    except _UNREADABLE as e:
         raise cli.ConfigError(f"{archive}: cannot unpack ({e})") from None
     root = into / run_name
     if not (root / layout.RESULTS_FILE).is_file() and not (root / layout.ASSESS).is_dir():
