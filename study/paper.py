@@ -671,6 +671,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     policies: dict[str, Path | None] = {
         name: final for name, final in finals.items()
         if layout.is_done(layout.assessment(root, name)) or layout.is_done(final)}
+    if cfg.render_only:
+        # Render from records alone: a run trained but not assessed (a call cut in its
+        # assessment) may have no checkpoint here, so it waits for a study call.
+        unassessed = [n for n in policies if not layout.is_done(layout.assessment(root, n))]
+        for name in unassessed:
+            _log(f"{name}: trained, not assessed; left out (a study call assesses it)")
+            del policies[name]
     if cfg.include_scripted:
         policies["scripted"] = None
     results = assess(assessor, policies, root, pool_runs)
