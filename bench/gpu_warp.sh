@@ -32,6 +32,7 @@
 #   bench/gpu_paper.sh for carrying both over).
 # Stage "profile" (either WORK): bench.profile_sac on Warp at the GPU preset
 #   (PROFILE_ARGS), profile.json; its trace comes back as trace.tgz when under 15 MB.
+#   PROFILE_S (600) is its limit: on a fresh machine Warp compiles its kernels within it.
 # The work takes its settings (WORK, STAGES and the rest) from the call that starts it.
 # $OUT gets warp.log and the JSON written so far (WORK=paper: the archives above; land
 # them with `python -m bench.land_paper` and commit before the next call);
@@ -85,7 +86,7 @@ if [ "${1:-}" = --work ]; then
   fi
   if has profile; then
     stage "profile: SAC's training step on Warp"
-    timeout ${PROFILE_S:-300} python -m bench.profile_sac --env_impl=warp \
+    timeout ${PROFILE_S:-600} python -m bench.profile_sac --env_impl=warp \
       --trace_dir=/tmp/sac_trace --out=$work/profile.json ${PROFILE_ARGS:-} 2>&1 \
       | grep --line-buffered -v -i "import warp\|import mujoco_warp"
     tar czf $work/.trace.tgz -C /tmp sac_trace 2>/dev/null \

@@ -303,6 +303,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             print(f"| {r['name'][:90]} | {r['total_ms']:.2f} |")
     result: dict[str, Any] = {"device": dev[0].device_kind, "config": cfg, "run": run,
                               "top_costs": costs}
+    # Written now and again after the breakdown: a run cut during the breakdown (its
+    # programs compile anew) keeps the trace's costs.
+    if bench.out:
+        io.write_json(bench.out, result, indent=1)
     if bench.breakdown:
         from bench import sac_step_breakdown as sb
 

@@ -116,6 +116,24 @@ def test_profile_of_a_tiny_run(tmp_path):
     assert json.loads(out.read_text())["run"]["steps_per_epoch"] == 8
 
 
+def test_profile_keeps_the_trace_costs_when_the_breakdown_is_cut(tmp_path, monkeypatch):
+    """The breakdown compiles programs of its own after the trace; a run cut there (a
+    device stage's time limit) has already written the trace's costs."""
+    from bench import profile_sac, sac_step_breakdown
+
+    def cut(*args, **kwargs):
+        raise KeyboardInterrupt("the stage's time limit")
+
+    monkeypatch.setattr(sac_step_breakdown, "time_acting", cut)
+    out = tmp_path / "profile.json"
+    with pytest.raises(KeyboardInterrupt):
+        profile_sac.main([
+            "--preset=tiny", "--env=toy", "--epochs=1", "--steps_per_epoch=8",
+            "--breakdown=true", f"--trace_dir={tmp_path / 'trace'}", f"--out={out}"])
+    kept = json.loads(out.read_text())
+    assert kept["top_costs"]["rows"] and "stages" not in kept
+
+
 def test_aot_export_loads_what_it_exported(tmp_path):
     """bench.aot_export at toy size: the epoch program exported by one process loads and
     compiles in fresh ones, cold and warm (the times are the bench's, not checked here)."""
