@@ -30,12 +30,16 @@ if ls .paper_state/*.tgz >/dev/null 2>&1; then
   finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
   # Every policy of the GPU preset, and the paper's run each fine-tune at a budget
   # starts from (ours:rlhf_large ours_p50:rlhf_small ...).
-  all=$(python -c "from study import paper as p; c = p.gpu_config(); print(*c.policy_list)")
+  # The last line only: importing MJX without warp-lang prints a note on stdout.
+  all=$(python -c "from study import paper as p; c = p.gpu_config(); print(*c.policy_list)" | tail -1)
   sources=$(python -c "from study import paper as p; c = p.gpu_config(); print(*(
     f'{n}:{p.paper_run_at(c, p.recipe_of(n)[1] or c.large_pairs)}'
-    for n in c.policy_list if p.recipe_of(n)[0] == 'ours'))")
+    for n in c.policy_list if p.recipe_of(n)[0] == 'ours'))" | tail -1)
+  [ -n "$all" ] && [ -n "$sources" ] || { echo "could not list the GPU preset's policies"; exit 1; }
   for pair in $sources; do
-    finished "${pair%%:*}" || rm -rf "/tmp/runs/paper/assess/${pair#*:}"
+    run=${pair#*:}
+    [ -n "$run" ] && [ "$run" != "$pair" ] || continue  # never an empty path to remove
+    finished "${pair%%:*}" || rm -rf "/tmp/runs/paper/assess/$run"
   done
   for p in $all; do
     if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
