@@ -24,34 +24,11 @@ mkdir -p /tmp/runs
 policies=""
 if ls .paper_state/*.tgz >/dev/null 2>&1; then
   for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
-  # Keep what was assessed; redo the rest. Trajectory arrays do not travel, and ours
-  # trains on rlhf_large's, so an unfinished ours redoes rlhf_large too.
-  # So does ours at another label budget (ours_p<n>) on the paper's run at that budget.
-  finished() { [ -f "/tmp/runs/paper/assess/$1/DONE.json" ]; }
-  # Every policy of the GPU preset, and the paper's run each fine-tune at a budget
-  # starts from (ours:rlhf_large ours_p50:rlhf_small ...).
-  # The last line only: importing MJX without warp-lang prints a note on stdout.
-  all=$(python -c "from study import paper as p; c = p.gpu_config(); print(*c.policy_list)" | tail -1)
-  sources=$(python -c "from study import paper as p; c = p.gpu_config(); print(*(
-    f'{n}:{p.paper_run_at(c, p.recipe_of(n)[1] or c.large_pairs)}'
-    for n in c.policy_list if p.recipe_of(n)[0] == 'ours'))" | tail -1)
-  [ -n "$all" ] && [ -n "$sources" ] || { echo "could not list the GPU preset's policies"; exit 1; }
-  for pair in $sources; do
-    run=${pair#*:}
-    [ -n "$run" ] && [ "$run" != "$pair" ] || continue  # never an empty path to remove
-    finished "${pair%%:*}" || rm -rf "/tmp/runs/paper/assess/$run"
-  done
-  for p in $all; do
-    if finished $p; then echo "kept $p"; else rm -rf "/tmp/runs/paper/$p"; policies="$policies,$p"; fi
-  done
-  # Re-runs against other pools (ours_pool_*) follow ours, so ours is always listed
-  # (a finished ours is kept, not retrained); an unfinished re-run is redone.
-  for d in /tmp/runs/paper/*_pool_*; do
-    [ -d "$d" ] || continue
-    if finished "$(basename "$d")"; then echo "kept $(basename "$d")"; else rm -rf "$d"; fi
-  done
-  case "$policies," in *,ours,*) ;; *) policies="$policies,ours";; esac
-  policies="--policies=${policies#,}"
+  # What the restored records cannot finish is removed and trained again: the last
+  # line is the call's --policies (importing MJX without warp-lang prints a note first).
+  said=$(python -m bench.paper_resume --run_root=/tmp/runs/paper) || exit 1
+  echo "$said"
+  policies=$(echo "$said" | tail -1)
 fi
 # Warp's banner and kernel-load lines (and MJX's note that warp-lang is absent), not errors.
 WARP_NOISE='Failed to import (mujoco_)?warp|^Module .* load on device|^Warp [0-9.]+ initialized'
