@@ -6,6 +6,9 @@
 #   call 1: carry [".wheels", ".warp/part_aa"]                     starts the work
 #   call 2: carry [".warp/part_ab", ".warp/part_ac", ".warp/SHA256"] the rest of warp-lang
 #   call 3...: carry []                                            waits, brings back
+# A call brings back warp_kernels.tgz, Warp's compiled kernels: copy it to .warp/kernels.tgz
+# and carry it in a later session's call, with the last piece or before (it saves the minutes a
+# fresh machine spends compiling them; Warp recompiles what does not match).
 # WORK=bench (the default), one stage after another, so the GPU never waits between calls:
 #   1. bench.warp_physics on JAX: the scripted controller over 1000 episodes, the held
 #      cup (standing, turning, wrist), env steps/s at BATCHES (warp_jax.json; WARP_ARGS:
@@ -148,6 +151,14 @@ if [ -n "${RESTART:-}" ] && [ -f $work/pid ]; then
   kill -- -"$(cat $work/pid)" 2>/dev/null; rm -rf $work /tmp/runs
 fi
 mkdir -p $work/parts
+# Warp's compiled kernels from an earlier machine (a call's warp_kernels.tgz, carried as
+# .warp/kernels.tgz): a fresh machine compiles them for minutes otherwise. Restored only
+# before Warp first runs here (it makes the cache directory), and before the pieces
+# that let it run.
+kcache=${WARP_CACHE_PARENT:-$HOME/.cache}
+if [ -f .warp/kernels.tgz ] && [ ! -d "$kcache/warp" ]; then
+  mkdir -p "$kcache" && tar xzf .warp/kernels.tgz -C "$kcache" && echo "restored Warp's kernels"
+fi
 for f in .warp/part_aa .warp/part_ab .warp/part_ac .warp/SHA256; do
   # Copied whole, then renamed: the work never reads a piece half-written.
   [ -f "$f" ] && [ ! -f "$work/parts/${f#.warp/}" ] && cp "$f" "$work/parts/.tmp" \
@@ -179,4 +190,15 @@ cp $work/warp.log $work/*.json $work/trace.tgz $work/out/state.tgz $work/out/pap
   --exclude=trajectories.npz --exclude=videos paper 2>/dev/null
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
+# Warp's kernels as they stand, for the next machine: when under 15 MB and a place is
+# left of the 8 files a call brings back (the results come first).
+if [ -d "$kcache/warp" ] && [ $(ls $OUT | wc -l) -lt 8 ] && [ ! -f $work/kernels_too_big ] \
+    && tar czf $work/.kernels.tgz -C "$kcache" warp 2>/dev/null; then
+  if [ $(stat -c %s $work/.kernels.tgz) -lt 15000000 ]; then
+    mv $work/.kernels.tgz $OUT/warp_kernels.tgz
+  else
+    echo "Warp's kernels: $(stat -c %s $work/.kernels.tgz) bytes, too many to bring back" \
+      | tee $work/kernels_too_big
+  fi
+fi
 ls -la $OUT
