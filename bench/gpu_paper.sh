@@ -10,7 +10,8 @@
 #                     the 16 MiB a returned file may have.
 # A study that does not fit one call: copy these files into .paper_state/ (git-ignored),
 # carry it, and call again: the run root is rebuilt from them and what is left is
-# trained (leave --policies out of PAPER_ARGS; the script works it out). Then, on a CPU
+# trained (bench.paper_resume works out --policies and refuses one in PAPER_ARGS, so
+# through bench/gpu_warp.sh: PAPER_GROUPS=all). Then, on a CPU
 # machine, the report with strips and videos, as a results folder to commit at once
 # (files outside the working tree do not outlive the machine):
 #   python -m bench.land_paper --returned=FILES_AT[,FILES_AT...] --out=results/NAME
@@ -22,13 +23,16 @@ export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=$
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 mkdir -p /tmp/runs
 policies=""
-if ls .paper_state/*.tgz >/dev/null 2>&1; then
+# Restored once, into a run root not yet there: a later group of the same work must
+# not put old records back over what the first trained.
+if ls .paper_state/*.tgz >/dev/null 2>&1 && [ ! -d /tmp/runs/paper ]; then
   for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
   # What the restored records cannot finish is removed and trained again: the last
   # line is the call's --policies (importing MJX without warp-lang prints a note first).
-  said=$(python -m bench.paper_resume --run_root=/tmp/runs/paper) || exit 1
+  said=$(python -m bench.paper_resume --run_root=/tmp/runs/paper ${PAPER_ARGS:-}) || exit 1
   echo "$said"
-  policies=$(echo "$said" | tail -1)
+  policies=$(echo "$said" | grep '^--policies=' | tail -1)
+  [ "$policies" = "--policies=" ] && policies=""
 fi
 # Warp's banner and kernel-load lines (and MJX's note that warp-lang is absent), not errors.
 WARP_NOISE='Failed to import (mujoco_)?warp|^Module .* load on device|^Warp [0-9.]+ initialized'

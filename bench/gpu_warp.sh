@@ -191,10 +191,13 @@ cp $work/warp.log $work/*.json $work/trace.tgz $work/out/state.tgz $work/out/pap
 [ -f $work/FAILED ] && cp $work/FAILED $OUT/ && cat $work/FAILED
 [ -f $work/DONE ] && touch $OUT/DONE
 # Warp's kernels as they stand, for the next machine: when under 15 MB and a place is
-# left of the 8 files a call brings back (the results come first).
+# left of what a call brings back (8 files, 64 MiB together; the results come first).
 if [ -d "$kcache/warp" ] && [ $(ls $OUT | wc -l) -lt 8 ] && [ ! -f $work/kernels_too_big ] \
     && tar czf $work/.kernels.tgz -C "$kcache" warp 2>/dev/null; then
-  if [ $(stat -c %s $work/.kernels.tgz) -lt 15000000 ]; then
+  ksize=$(stat -c %s $work/.kernels.tgz)
+  if [ $(( $(du -sb $OUT | cut -f1) + ksize )) -ge 62000000 ]; then
+    echo "Warp's kernels: no room left in this call's files"
+  elif [ $ksize -lt 15000000 ]; then
     mv $work/.kernels.tgz $OUT/warp_kernels.tgz
   else
     echo "Warp's kernels: $(stat -c %s $work/.kernels.tgz) bytes, too many to bring back" \

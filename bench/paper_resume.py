@@ -1,13 +1,16 @@
 """Which runs a study restored on a fresh machine must train again, and clearing them.
 
-    python -m bench.paper_resume --run_root=/tmp/runs/paper [--study_preset=gpu]
+    python -m bench.paper_resume --run_root=/tmp/runs/paper [--study_preset=gpu] [STUDY FLAGS]
 
 `bench/gpu_paper.sh` restores a study's records (``paper_gpu.tgz``) and the checkpoints
 later runs start from (``state.tgz``) into a new run root, then asks this for the
-``--policies`` of the call that goes on (the last line printed). A policy is kept when
-its assessment finished; every other run directory of the preset is removed, so the
-study trains it from the start. Records alone cannot finish a run: trajectory arrays
-and most checkpoints do not travel.
+``--policies`` of the call that goes on: the one line printed that starts with
+``--policies=``. STUDY FLAGS are the study's own (``PAPER_ARGS``: ``--pools``, the label
+budgets...), so the plan is the call's; ``--policies`` among them is refused, since the
+plan is this command's to make. A policy is kept when its assessment finished, or when
+it is trained and its checkpoint is here (the study assesses it); every other run
+directory of the preset is removed, so the study trains it from the start. Records alone
+cannot finish a run: trajectory arrays and most checkpoints do not travel.
 """
 
 from __future__ import annotations
@@ -39,22 +42,23 @@ def resume(root: Path, cfg: study_paper.PaperConfig) -> list[str]:
 
     # Ours at a label budget fine-tunes on the trajectories of the paper's run at that
     # budget, which do not travel: an unfinished one redoes that run too.
+    redo = set()
     for name in cfg.policy_list:
         family, pairs = study_paper.recipe_of(name)
         if family == "ours" and not finished(name):
-            source = study_paper.paper_run_at(cfg, pairs or cfg.large_pairs)
-            shutil.rmtree(layout.assessment(root, source), ignore_errors=True)
+            redo.add(study_paper.paper_run_at(cfg, pairs or cfg.large_pairs))
     todo = []
     for name in cfg.policy_list:
-        if finished(name):
+        if name not in redo and (finished(name) or study_paper.assessable(root / name)):
             print(f"kept {name}")
-        else:
-            shutil.rmtree(root / name, ignore_errors=True)
-            todo.append(name)
+            continue
+        shutil.rmtree(layout.assessment(root, name), ignore_errors=True)
+        shutil.rmtree(root / name, ignore_errors=True)
+        todo.append(name)
     # A re-run against another pool is planned only with its variant, so the variant is
     # always listed (a finished one is kept, not retrained); an unfinished re-run is redone.
     for name in cfg.pool_runs():
-        if finished(name):
+        if finished(name) or study_paper.assessable(root / name):
             print(f"kept {name}")
         else:
             shutil.rmtree(root / name, ignore_errors=True)
@@ -64,17 +68,23 @@ def resume(root: Path, cfg: study_paper.PaperConfig) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> list[str]:
-    args, _ = cli.parse_config(list(sys.argv[1:] if argv is None else argv),
-                               {"default": ResumeConfig}, "default")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    values, _ = cli.split_argv(argv)
+    own = {f.name for f in dataclasses.fields(ResumeConfig)}
+    args = cli.override(ResumeConfig(), {k: v for k, v in values.items() if k in own})
+    study_args = [a for a in argv if a[2:].partition("=")[0].replace("-", "_") not in own]
     root = Path(args.run_root)
     if not (root / layout.ASSESS).is_dir():
         raise cli.ConfigError(f"--run_root: {root} holds no {layout.ASSESS}/ (not a study's "
                               "run root, or nothing restored)")
-    if args.study_preset not in study_paper.PRESETS:
-        raise cli.ConfigError(f"--study_preset must be one of {sorted(study_paper.PRESETS)}, "
-                              f"got {args.study_preset!r}")
-    todo = resume(root, study_paper.PRESETS[args.study_preset]())
-    print(f"--policies={','.join(todo)}" if todo else "")
+    if "policies" in values:
+        raise cli.ConfigError("--policies: a resumed study plans its own; leave it out of "
+                              "the study's flags (PAPER_GROUPS=all)")
+    cfg, _ = cli.parse_config([f"--preset={args.study_preset}", *study_args],
+                              study_paper.PRESETS, args.study_preset)
+    todo = resume(root, cfg)
+    # The line gpu_paper.sh reads; "--policies=" with nothing after it: nothing is left.
+    print(f"--policies={','.join(todo)}")
     return todo
 
 

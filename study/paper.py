@@ -479,6 +479,13 @@ def final_policy(run: Path) -> Path:
     return run / layout.SAC if (run / layout.SAC).exists() else run
 
 
+def assessable(run: Path) -> bool:
+    """Whether a run's policy is trained and here to assess: a study's records travel
+    without most checkpoints, so a trained run may have none."""
+    final = final_policy(run)
+    return layout.is_done(final) and (final / rd.CHECKPOINT_DIR).is_dir()
+
+
 def assess(assessor: Any, policies: dict[str, Path | None], root: Path,
            pools: dict[str, str] | None = None) -> dict[str, Any]:
     """Assess policies (kept in ``assess/<name>/``), in the order given; keep 4
@@ -672,11 +679,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         name: final for name, final in finals.items()
         if layout.is_done(layout.assessment(root, name)) or layout.is_done(final)}
     if cfg.render_only:
-        # Render from records alone: a run trained but not assessed (a call cut in its
-        # assessment) may have no checkpoint here, so it waits for a study call.
-        unassessed = [n for n in policies if not layout.is_done(layout.assessment(root, n))]
+        # Records travel without most checkpoints: a run trained but not assessed (a
+        # call cut in its assessment) whose checkpoint is not here waits for a study call.
+        unassessed = [n for n, final in policies.items() if final is not None
+                      and not layout.is_done(layout.assessment(root, n))
+                      and not assessable(runs[n])]
         for name in unassessed:
-            _log(f"{name}: trained, not assessed; left out (a study call assesses it)")
+            _log(f"{name}: trained, not assessed, no checkpoint here; left out (a study "
+                 "call where it has one assesses it)")
             del policies[name]
     if cfg.include_scripted:
         policies["scripted"] = None

@@ -50,9 +50,40 @@ def test_an_unfinished_pool_rerun_is_redone(tmp_path):
     assert "ours" in todo and "baseline" not in todo
 
 
-def test_refuses_a_root_with_nothing_restored(tmp_path):
+def test_a_trained_run_whose_checkpoint_is_here_is_kept(tmp_path):
+    """state.tgz carries the baseline's checkpoint: trained but not assessed, it is
+    assessed by the study, not trained again."""
+    cfg = study_paper.gpu_config()
+    root = tmp_path / "paper"
+    (root / "baseline" / "checkpoints").mkdir(parents=True)  # the baseline is a SAC run
+    layout.mark_done(root / "baseline")
+    (root / layout.ASSESS).mkdir()
+    todo = paper_resume.resume(root, cfg)
+    assert "baseline" not in todo and (root / "baseline" / "checkpoints").is_dir()
+
+
+def test_prints_the_policies_last_and_takes_the_study_flags(tmp_path, capsys):
+    """gpu_paper.sh reads the one line starting --policies=; the study's own flags
+    (PAPER_ARGS) shape the plan."""
+    root = tmp_path / "paper"
+    cfg = study_paper.cpu_config()
+    _restored(root, list(cfg.policy_list), [])
+    todo = paper_resume.main([f"--run_root={root}", "--study_preset=cpu", "--jobs=3",
+                              "--env.impl=jax"])
+    lines = capsys.readouterr().out.splitlines()
+    assert todo == [] and lines[-1] == "--policies=" and "kept baseline" in lines
+    todo = paper_resume.main([f"--run_root={root}", "--study_preset=cpu",
+                              "--pools=reweighted", "--pool_variant=ours"])
+    assert todo == ["ours"]  # its pool re-run is not here: planned with its variant
+    assert capsys.readouterr().out.splitlines()[-1] == "--policies=ours"
+
+
+def test_refuses_bad_input_before_removing_anything(tmp_path):
     with pytest.raises(cli.ConfigError, match="holds no assess/"):
         paper_resume.main([f"--run_root={tmp_path}"])
-    (tmp_path / layout.ASSESS).mkdir()
-    with pytest.raises(cli.ConfigError, match="--study_preset must be one of"):
+    _restored(tmp_path, ["baseline"], ["ours"])
+    with pytest.raises(cli.ConfigError, match="unknown preset"):
         paper_resume.main([f"--run_root={tmp_path}", "--study_preset=big"])
+    with pytest.raises(cli.ConfigError, match="--policies: a resumed study plans its own"):
+        paper_resume.main([f"--run_root={tmp_path}", "--policies=ours"])
+    assert (tmp_path / "ours").is_dir()

@@ -280,16 +280,19 @@ def test_rerun_continues_without_retraining(study, tmp_path):
 def test_render_only_reports_what_was_assessed(study, tmp_path, monkeypatch):
     """A device call cut during a run's assessment returns records without the run's
     checkpoints: rendering those records reports every assessed policy and leaves the
-    unassessed one out, instead of failing on its missing checkpoint."""
+    unassessed one out, instead of failing on its missing checkpoint; an unassessed run
+    whose checkpoint is here is assessed, as before."""
     root = tmp_path / "paper"
     shutil.copytree(study[0], root)
     shutil.rmtree(root / layout.ASSESS / "ours_p6")
     shutil.rmtree(root / "ours_p6" / "sac" / "checkpoints")
+    shutil.rmtree(root / layout.ASSESS / "rlhf_small")
     monkeypatch.setattr(paper, "render_media", lambda *a: None)  # no GL needed here
     results = paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--render_only=true",
                           *TOY])
     assert set(results) == POLICIES - {"ours_p6"}
     assert results["baseline"] == study[1]["baseline"]
+    assert layout.is_done(layout.assessment(root, "rlhf_small"))
 
 
 def test_jobs_run_each_run_in_a_worker_and_report_the_whole(study, tmp_path):
