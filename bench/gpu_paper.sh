@@ -25,12 +25,16 @@ mkdir -p /tmp/runs
 policies=""
 # Restored once, into a run root not yet there: a later group of the same work must
 # not put old records back over what the first trained.
+# It lands in the run root only once planned, so a call refused here restores again.
 if ls .paper_state/*.tgz >/dev/null 2>&1 && [ ! -d /tmp/runs/paper ]; then
-  for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs && echo "restored $f"; done
-  # What the restored records cannot finish is removed and trained again: the last
-  # line is the call's --policies (importing MJX without warp-lang prints a note first).
-  said=$(python -m bench.paper_resume --run_root=/tmp/runs/paper ${PAPER_ARGS:-}) || exit 1
+  rm -rf /tmp/runs_restored && mkdir /tmp/runs_restored
+  for f in .paper_state/*.tgz; do tar xzf "$f" -C /tmp/runs_restored && echo "restored $f"; done
+  # What the restored records cannot finish is removed and trained again; the line
+  # starting --policies= is the call's (importing MJX without warp-lang prints a note).
+  said=$(python -m bench.paper_resume --run_root=/tmp/runs_restored/paper ${PAPER_ARGS:-}) \
+    || { rm -rf /tmp/runs_restored; exit 1; }
   echo "$said"
+  mv /tmp/runs_restored/paper /tmp/runs/paper && rm -rf /tmp/runs_restored
   policies=$(echo "$said" | grep '^--policies=' | tail -1)
   [ "$policies" = "--policies=" ] && policies=""
 fi
