@@ -195,13 +195,12 @@ cp $work/warp.log $work/*.json $work/trace.tgz $work/out/state.tgz $work/out/pap
 if [ -d "$kcache/warp" ] && [ $(ls $OUT | wc -l) -lt 8 ] && [ ! -f $work/kernels_too_big ] \
     && tar czf $work/.kernels.tgz -C "$kcache" warp 2>/dev/null; then
   ksize=$(stat -c %s $work/.kernels.tgz)
-  if [ $(( $(du -sb $OUT | cut -f1) + ksize )) -ge 62000000 ]; then
+  if [ $ksize -ge 15000000 ]; then
+    echo "Warp's kernels: $ksize bytes, too many to bring back" | tee $work/kernels_too_big
+  elif [ $(( $(du -sb $OUT | cut -f1) + ksize )) -ge 62000000 ]; then
     echo "Warp's kernels: no room left in this call's files"
-  elif [ $ksize -lt 15000000 ]; then
-    mv $work/.kernels.tgz $OUT/warp_kernels.tgz
   else
-    echo "Warp's kernels: $(stat -c %s $work/.kernels.tgz) bytes, too many to bring back" \
-      | tee $work/kernels_too_big
+    mv $work/.kernels.tgz $OUT/warp_kernels.tgz
   fi
 fi
 ls -la $OUT

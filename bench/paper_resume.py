@@ -1,21 +1,21 @@
 """Which runs a study restored on a fresh machine must train again, and clearing them.
 
-    python -m bench.paper_resume --run_root=/tmp/runs/paper [--study_preset=gpu] [STUDY FLAGS]
+    python -m bench.paper_resume --run_root=/tmp/runs/paper [--preset=gpu] [STUDY FLAGS]
 
 `bench/gpu_paper.sh` restores a study's records (``paper_gpu.tgz``) and the checkpoints
 later runs start from (``state.tgz``) into a new run root, then asks this for the
 ``--policies`` of the call that goes on: the one line printed that starts with
-``--policies=``. STUDY FLAGS are the study's own (``PAPER_ARGS``: ``--pools``, the label
-budgets...), so the plan is the call's; ``--policies`` among them is refused, since the
-plan is this command's to make. A policy is kept when its assessment finished, or when
-it is trained and its checkpoint is here (the study assesses it); every other run
-directory of the preset is removed, so the study trains it from the start. Records alone
-cannot finish a run: trajectory arrays and most checkpoints do not travel.
+``--policies=``. The preset and STUDY FLAGS are the study's own (``PAPER_ARGS``:
+``--pools``, the label budgets...), so the plan is the call's; ``--policies`` among them
+is refused, since the plan is this command's to make. A policy is kept when its
+assessment finished, or when it is trained and its checkpoint is here (the study
+assesses it); every other run directory of the preset is removed, so the study trains it
+from the start. Records alone cannot finish a run: trajectory arrays and most
+checkpoints do not travel.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 import sys
 from collections.abc import Sequence
@@ -24,14 +24,6 @@ from pathlib import Path
 from common import cli
 from study import layout
 from study import paper as study_paper
-
-
-@dataclasses.dataclass(frozen=True)
-class ResumeConfig:
-    run_root: str = ""
-    """The restored study's run root (holds ``assess/``)."""
-    study_preset: str = "gpu"
-    """The study preset whose policies the call goes on with."""
 
 
 def resume(root: Path, cfg: study_paper.PaperConfig) -> list[str]:
@@ -69,24 +61,18 @@ def resume(root: Path, cfg: study_paper.PaperConfig) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> list[str]:
     argv = list(sys.argv[1:] if argv is None else argv)
-    values, _ = cli.split_argv(argv)
-    own = {f.name for f in dataclasses.fields(ResumeConfig)}
-    args = cli.override(ResumeConfig(), {k: v for k, v in values.items() if k in own})
-    study_args = [a for a in argv if a[2:].partition("=")[0].replace("-", "_") not in own]
-    root = Path(args.run_root)
+    if "policies" in cli.split_argv(argv)[0]:
+        raise cli.ConfigError("--policies: a resumed study plans its own; leave it out of "
+                              "the study's flags (PAPER_GROUPS=all)")
+    cfg, extra = cli.parse_config(argv, study_paper.PRESETS, "gpu", passthrough=("run_root",))
+    root = Path(extra.get("run_root", ""))
     if not (root / layout.ASSESS).is_dir():
         raise cli.ConfigError(f"--run_root: {root} holds no {layout.ASSESS}/ (not a study's "
                               "run root, or nothing restored)")
-    if "policies" in values:
-        raise cli.ConfigError("--policies: a resumed study plans its own; leave it out of "
-                              "the study's flags (PAPER_GROUPS=all)")
-    cfg, _ = cli.parse_config([f"--preset={args.study_preset}", *study_args],
-                              study_paper.PRESETS, args.study_preset)
     todo = resume(root, cfg)
     # The line gpu_paper.sh reads; "--policies=" with nothing after it: nothing is left.
     print(f"--policies={','.join(todo)}")
     return todo
-
 
 if __name__ == "__main__":
     cli.run_main(main, "bench.paper_resume")

@@ -681,8 +681,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if cfg.render_only:
         # Records travel without most checkpoints: a run trained but not assessed (a
         # call cut in its assessment) whose checkpoint is not here waits for a study call.
-        unassessed = [n for n, final in policies.items() if final is not None
-                      and not layout.is_done(layout.assessment(root, n))
+        unassessed = [n for n in policies if not layout.is_done(layout.assessment(root, n))
                       and not assessable(runs[n])]
         for name in unassessed:
             _log(f"{name}: trained, not assessed, no checkpoint here; left out (a study "

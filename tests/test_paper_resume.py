@@ -68,11 +68,11 @@ def test_prints_the_policies_last_and_takes_the_study_flags(tmp_path, capsys):
     root = tmp_path / "paper"
     cfg = study_paper.cpu_config()
     _restored(root, list(cfg.policy_list), [])
-    todo = paper_resume.main([f"--run_root={root}", "--study_preset=cpu", "--jobs=3",
+    todo = paper_resume.main([f"--run_root={root}", "--preset=cpu", "--jobs=3",
                               "--env.impl=jax"])
     lines = capsys.readouterr().out.splitlines()
     assert todo == [] and lines[-1] == "--policies=" and "kept baseline" in lines
-    todo = paper_resume.main([f"--run_root={root}", "--study_preset=cpu",
+    todo = paper_resume.main([f"--run_root={root}", "--preset=cpu",
                               "--pools=reweighted", "--pool_variant=ours"])
     assert todo == ["ours"]  # its pool re-run is not here: planned with its variant
     assert capsys.readouterr().out.splitlines()[-1] == "--policies=ours"
@@ -83,7 +83,7 @@ def test_refuses_bad_input_before_removing_anything(tmp_path):
         paper_resume.main([f"--run_root={tmp_path}"])
     _restored(tmp_path, ["baseline"], ["ours"])
     with pytest.raises(cli.ConfigError, match="unknown preset"):
-        paper_resume.main([f"--run_root={tmp_path}", "--study_preset=big"])
+        paper_resume.main([f"--run_root={tmp_path}", "--preset=big"])
     with pytest.raises(cli.ConfigError, match="--policies: a resumed study plans its own"):
         paper_resume.main([f"--run_root={tmp_path}", "--policies=ours"])
     assert (tmp_path / "ours").is_dir()
