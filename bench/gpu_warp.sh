@@ -24,7 +24,7 @@
 #   SAC_RUNS="..." runs a sweep on Warp alone; SAC_WARM=1 runs each sweep again on the
 #   compilation cache the first filled; EVAL_EVERY sets how often a run is evaluated.
 # WORK=paper (STAGES default "paper"; e.g. STAGES="profile paper" profiles SAC's step on
-#   Warp first, "warp learned paper" checks the env): `make paper PRESET=gpu` on Warp
+#   Warp first, "warp learned paper" checks the env, "paper sac" times SAC after it): `make paper PRESET=gpu` on Warp
 #   (--env.impl=warp, contact capacity NACONMAX) through bench/gpu_paper.sh (no
 #   rendering: the report is rendered on a CPU machine from what it brings back), one
 #   call of the study per group of PAPER_GROUPS (";"-separated --policies lists, "all"
@@ -108,9 +108,8 @@ if [ "${1:-}" = --work ]; then
         PAPER_ARGS="$warp $policies ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
         || { echo "the study failed in group $group" > $work/FAILED; exit 1; }
     done
-    stage "all done"
-    touch $work/DONE
-    exit 0
+    # STAGES="paper sac": SAC's timing after the study, on the Warp kernels it compiled.
+    has sac || { stage "all done"; touch $work/DONE; exit 0; }
   fi
   if has sac && { ! has warp || python - $work/warp.json <<'EOF'
 import json, sys
