@@ -50,8 +50,13 @@ def cup_distance_mm(scripted: dict[str, Any], name: str, ref: str = "jax") -> di
 
 def report(run_dir: Path) -> str:
     m = merged(run_dir)
-    lines = [f"device: {m['device']}", "",
-             "| backend | batch | compile s | control steps/s | vs JAX |", "|---|---|---|---|---|"]
+    sweeps = [(path, _load(path)) for path in sorted(run_dir.glob("sweep_*.json"))]
+    device = m["device"] or next((d.get("device") for _, d in sweeps if d.get("device")), None)
+    # A table with no rows is left out: a run of some stages (STAGES=sac) has only sweeps.
+    lines = [f"device: {device}"]
+    if m["rows"]:
+        lines += ["", "| backend | batch | compile s | control steps/s | vs JAX |",
+                  "|---|---|---|---|---|"]
     jax_sps = {r["batch"]: r["control_steps_per_s"] for r in m["rows"]
                if r["impl"] == "jax" and "control_steps_per_s" in r}
     for r in m["rows"]:
@@ -62,8 +67,9 @@ def report(run_dir: Path) -> str:
                  if r["batch"] in jax_sps else "")
         lines.append(f"| {r['impl']} | {r['batch']:,} | {r['compile_s']:.1f} | "
                      f"{r['control_steps_per_s']:,.0f} | {ratio} |")
-    lines += ["", "| backend | scripted success | 95% interval | unstable | cups vs JAX: "
-              "median mm | p90 mm | max mm |", "|---|---|---|---|---|---|---|"]
+    if m["scripted"]:
+        lines += ["", "| backend | scripted success | 95% interval | unstable | cups vs JAX: "
+                  "median mm | p90 mm | max mm |", "|---|---|---|---|---|---|---|"]
     for name, s in m["scripted"].items():
         if "error" in s:
             lines.append(f"| {name} | error: {s['error']} | | | | | |")
@@ -75,8 +81,9 @@ def report(run_dir: Path) -> str:
                 else "| |")
         lines.append(f"| {name} | {s['successes']}/{s['episodes']} = {s['success_rate']:.1%} | "
                      f"{lo:.1%}-{hi:.1%} | {s['unstable']} | {cols} |")
-    lines += ["", "| backend | motion | grips | worst slip mm | median slip mm | holding at end |",
-              "|---|---|---|---|---|---|"]
+    if m["held"]:
+        lines += ["", "| backend | motion | grips | worst slip mm | median slip mm | "
+                  "holding at end |", "|---|---|---|---|---|---|"]
     for name, h in m["held"].items():
         for motion, r in h.items():
             if not isinstance(r, dict):
@@ -85,11 +92,11 @@ def report(run_dir: Path) -> str:
             lines.append(f"| {name} | {motion} ({r['hold_s']:.0f} s) | {r['seeds']} | "
                          f"{r['worst_slip_mm']:.1f} | {r['median_slip_mm']:.1f} | "
                          f"{r['holding_at_end']}/{r['seeds']} |")
-    lines += ["", "| file | run | trainer | compile s | to 90% s | to 95% s | final success | "
-              "env steps | env steps/s (most) |", "|---|---|---|---|---|---|---|---|---|"]
+    if sweeps:
+        lines += ["", "| file | run | trainer | compile s | to 90% s | to 95% s | final success | "
+                  "env steps | env steps/s (most) |", "|---|---|---|---|---|---|---|---|---|"]
     to95: dict[tuple[str, str], list[tuple[str, float]]] = {}  # (env impl, run) -> times
-    for path in sorted(run_dir.glob("sweep_*.json")):
-        d = _load(path)
+    for path, d in sweeps:
         impl = d.get("sweep", {}).get("env_impl", "?")
         for r in d["rows"]:
             reached = r.get("reached", {})

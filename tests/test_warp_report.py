@@ -51,3 +51,15 @@ def test_report_ratios_and_cup_distances(tmp_path: Path) -> None:
 def test_bad_run_dir_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(cli.ConfigError, match="RUN_DIR"):
         warp_report.main([str(tmp_path / "missing")])
+
+
+def test_sweeps_alone_leave_the_env_tables_out(tmp_path: Path) -> None:
+    _write(tmp_path / "sweep_warp.json", {"device": "H200", "sweep": {"env_impl": "warp"},
+                                          "rows": [{"run": "base", "impl": "ours",
+                                                    "compile_s": 5.0, "env_steps": 10,
+                                                    "final_success": 0.97, "evals": [],
+                                                    "reached": {}}]})
+    text = warp_report.report(tmp_path)
+    assert text.startswith("device: H200")
+    assert "control steps/s" not in text and "scripted success" not in text
+    assert "| sweep_warp.json (warp) | base | ours | 5.0 | - | - | 97.0% | 10 | - |" in text
