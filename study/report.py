@@ -93,12 +93,17 @@ def label_budget_figure(results: dict[str, Any], path: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for family, pts in lines.items():
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    # Families often coincide (every one from scratch at 0% success): a marker and a
+    # dash of its own each, so a line drawn over another still shows.
+    markers, dashes = "osD^vP*X", ("-", "--", "-.", ":")
+    for i, (family, pts) in enumerate(lines.items()):
         pts.sort()
         x = [p[0] for p in pts]
         for ax, col in zip(axes, (1, 2), strict=True):
-            ax.plot(x, [p[col] for p in pts], "o-", label=family)
+            ax.plot(x, [p[col] for p in pts], marker=markers[i % len(markers)],
+                    ls=dashes[i % len(dashes)], mfc="none", ms=7, label=family)
+    budgets = sorted({p[0] for pts in lines.values() for p in pts})
     for ref, style in (("baseline", "k--"), ("scripted", "g:"), ("oracle", "r-.")):
         if ref in results:
             r = results[ref]
@@ -111,7 +116,10 @@ def label_budget_figure(results: dict[str, Any], path: Path) -> bool:
                 ylim=(-0.02, 1.02), title="task success")
     axes[1].set(xscale="log", xlabel="labels used (pairs)", ylabel="humanness (1-5)",
                 ylim=(1, 5), title="simulated humanness")
-    axes[1].legend(fontsize=8)
+    for ax in axes:
+        ax.set_xticks(budgets, [f"{b}\n({2 * b} prefs)" for b in budgets])
+        ax.minorticks_off()
+    axes[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     try:
         io.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
