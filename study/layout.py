@@ -61,7 +61,7 @@ EVAL_FILE = "eval.json"  # a baseline run's final evaluation
 # Each family's runs under their plain names, the last at the large budget (the one a
 # budget run of the family is made like).
 BUDGET_FAMILIES: dict[str, tuple[str, ...]] = {
-    "rlhf": ("rlhf_small", "rlhf_large"), "ours": ("ours",),
+    "rlhf": ("rlhf_small", "rlhf_large"), "ours": ("ours",), "ours_rounds": ("ours_rounds",),
     "online_uniform": ("online_uniform",), "online_disagreement": ("online_disagreement",),
     "online_clone": ("online_clone",)}
 _BUDGET_RUN = re.compile(rf"^({'|'.join(BUDGET_FAMILIES)})_p([1-9][0-9]*)$")

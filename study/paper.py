@@ -59,8 +59,8 @@ from train.online.loop import SUMMARY_FILE as ONLINE_SUMMARY
 # The 100-preference run goes last: it matters least, so a run cut short by a time
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
 # so does the oracle's fine-tuning.
-TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "oracle", "oracle_ft", "rlhf_small",
-               "online_uniform", "online_disagreement", "online_clone")
+TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "ours_rounds", "oracle", "oracle_ft",
+               "rlhf_small", "online_uniform", "online_disagreement", "online_clone")
 # Online preference learning (train.online) by query rule, at the large label budget.
 # online_clone starts from an offline clone of the scripted controller and keeps its
 # demonstrations (PaperConfig.online_clone).
@@ -71,6 +71,7 @@ ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement",
 RECIPES = {"rlhf_large": ("large_pairs", "paper", False),
            "rlhf_small": ("small_pairs", "paper", False),
            "ours": ("large_pairs", "finetune", True),
+           "ours_rounds": ("large_pairs", "finetune", True),
            "oracle": (None, "oracle", False), "oracle_ft": (None, "oracle", True)}
 
 
@@ -85,8 +86,8 @@ class PaperConfig:
     # train after the rest.
     # online_clone is the GPU preset's (its offline clone costs CPU minutes of
     # compilation and pretraining): add it here to train it elsewhere.
-    policies: str = ("baseline,rlhf_large,ours,oracle,oracle_ft,rlhf_small,online_uniform,"
-                     "online_disagreement")
+    policies: str = ("baseline,rlhf_large,ours,ours_rounds,oracle,oracle_ft,rlhf_small,"
+                     "online_uniform,online_disagreement")
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation
@@ -107,7 +108,11 @@ class PaperConfig:
     rated_episodes: int = 24
     ours_hand_weight: float = 1.0
     ours_learned_weight: float = 1.0
-    ours_rounds: int = 2
+    ours_rounds: int = 2  # ours' rounds, each asking its whole budget again
+    # ours_rounds (Table III's "rounds"): its label budget split over this many rounds
+    # of collect-label-reward-fine-tune, each round's episodes mostly from the policy
+    # of the round before, so it compares with ours at equal labels.
+    rounds_of_rounds: int = 2
     oracle_scale: float = 100.0  # the oracle's reward: this x the per-step score
     # The oracle's reach shaping (study.rlhf.RLHFConfig.shaping), in its reward units:
     # the score pays nothing until the cup moves, and SAC on it alone never found the
@@ -155,6 +160,9 @@ class PaperConfig:
             raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
+        if self.rounds_of_rounds < 1:
+            raise cli.ConfigError(f"--rounds_of_rounds must be >= 1, got "
+                                  f"{self.rounds_of_rounds}")
         unknown = {p for p in self.policy_list
                    if p not in TRAIN_ORDER and not layout.budget_run(p)}
         if unknown or not self.policy_list:
@@ -170,6 +178,13 @@ class PaperConfig:
             if same != p:
                 raise cli.ConfigError(f"--policies: {p} is {same} (its label budget); "
                                       "name that instead")
+        for p in self.policy_list:
+            base, pairs = recipe_of(p)
+            budget = pairs or self.large_pairs
+            if base == "ours_rounds" and budget % self.rounds_of_rounds:
+                raise cli.ConfigError(f"--policies: {p} splits {budget} pairs over "
+                                      f"--rounds_of_rounds={self.rounds_of_rounds} rounds: "
+                                      "give a budget they divide")
         if self.pool_variant not in (*RECIPES, *ONLINE):
             raise cli.ConfigError(f"--pool_variant must be one of "
                                   f"{(*RECIPES, *ONLINE)}, got {self.pool_variant!r}")
@@ -361,13 +376,17 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     pairs_field, variant, from_baseline = RECIPES[recipe or name]
     is_ours = variant == "finetune"
     n_pairs = pairs or (getattr(cfg, pairs_field) if pairs_field else 1)
+    rounds = cfg.ours_rounds if is_ours else 1
+    if (recipe or name) == "ours_rounds":  # the budget split over its rounds
+        rounds = cfg.rounds_of_rounds
+        n_pairs //= rounds
     label = rlhf.LabelSimConfig() if not pool else rlhf.LabelSimConfig(pool=pool)
     rcfg = rlhf.RLHFConfig(
         n_pairs=n_pairs, variant=variant,
         baseline_run=str(baseline) if from_baseline else "",
         hand_weight=cfg.ours_hand_weight if is_ours else 0.0,
         learned_weight=cfg.ours_learned_weight if is_ours else 1.0,
-        rounds=cfg.ours_rounds if is_ours else 1, env=cfg.env,
+        rounds=rounds, env=cfg.env,
         eval_episodes=cfg.eval_episodes,
         rated_episodes=cfg.rated_episodes, oracle_scale=cfg.oracle_scale,
         shaping=(cfg.oracle_shaping if variant == "oracle" else cfg.ours_shaping if is_ours
@@ -377,13 +396,14 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         stages=("collect", "label", "reward", "sac"),
     )
     same = root / paper_run_at(cfg, n_pairs) / layout.DATASET
-    if is_ours and not pool and layout.is_done(same / layout.LABELS):
+    if (recipe or name) == "ours" and not pool and layout.is_done(same / layout.LABELS):
         # Round 0 of ours sees the very preferences the paper's model at its budget saw;
         # only what it does with them differs.
         rcfg = dataclasses.replace(rcfg, dataset=str(same), labels=str(
             layout.sim_labels(same, rcfg.seed)))
     _log(f"{name}: " + ("the raters' score as reward" if variant == "oracle" else
-                        f"{n_pairs} pairs") + f", variant {variant}"
+                        f"{n_pairs} pairs" + (f" a round, {rounds} rounds" if rounds > 1
+                                              else "")) + f", variant {variant}"
          + (", from the baseline" if from_baseline else "") + (f", pool {pool}" if pool
                                                                 else ""))
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
@@ -552,12 +572,12 @@ def plan(cfg: PaperConfig) -> list[Step]:
 def prerequisites(cfg: PaperConfig, steps: Sequence[Step]) -> dict[str, tuple[str, ...]]:
     """What each step needs finished first, among ``steps``: a fine-tune needs the
     baseline, and ours at a budget the paper's run at that budget (whose preferences
-    its round 0 reuses, `run_rlhf`)."""
+    its round 0 reuses, `run_rlhf`; ours_rounds asks fewer a round, so its own)."""
     names = {s.name for s in steps}
     out: dict[str, tuple[str, ...]] = {}
     for s in steps:
         needs = [layout.BASELINE] if from_baseline(s.recipe) else []
-        if s.recipe in RECIPES and RECIPES[s.recipe][1] == "finetune" and not s.pool:
+        if s.recipe == "ours" and not s.pool:
             needs.append(paper_run_at(cfg, s.pairs or cfg.large_pairs))
         out[s.name] = tuple(n for n in needs if n in names and n != s.name)
     return out

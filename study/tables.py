@@ -31,6 +31,8 @@ POLICY_LABELS = {
     "rlhf_small": "RLHF, 100 preferences (paper's method)",
     "rlhf_large": "RLHF, 1000 preferences (paper's method)",
     "ours": "Ours: RLHF as fine-tuning of the baseline, hand-coded + learned reward",
+    "ours_rounds": "Ours in rounds: the same budget asked over rounds, each round's "
+                   "episodes mostly from the last round's policy",
     "scripted": "Scripted pick-and-place (reference, not learned)",
     "oracle": "Oracle: SAC on the raters' hidden score (diagnostic upper bound)",
     "oracle_ft": "Oracle as fine-tuning of the baseline (diagnostic upper bound)",
@@ -45,6 +47,7 @@ POLICY_LABELS = {
 
 # Each budget family's label (`study.layout.BUDGET_FAMILIES`).
 FAMILY_LABELS = {"rlhf": "RLHF (paper's method)", "ours": POLICY_LABELS["ours"],
+                 "ours_rounds": POLICY_LABELS["ours_rounds"],
                  "online_uniform": POLICY_LABELS["online_uniform"],
                  "online_disagreement": POLICY_LABELS["online_disagreement"],
                  "online_clone": POLICY_LABELS["online_clone"]}

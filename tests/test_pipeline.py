@@ -40,7 +40,8 @@ TOY = [
     "--online.pairs_per_round=6", "--online.query_episodes=8", "--online.candidates=16",
     "--online.final_episodes=8",
 ]
-POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "oracle", "oracle_ft",
+POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "ours_rounds", "oracle",
+            "oracle_ft",
             "online_uniform", "online_disagreement", "online_disagreement_pool_reweighted",
             "scripted",
             "ours_p6"}
@@ -57,7 +58,8 @@ def study(tmp_path_factory):
     # JAX may lower a program again with its private functions duplicated: a new key).
     done = subprocess.run(
         [sys.executable, "-m", "study.paper", "--preset=cpu", f"--run_root={root}",
-         "--policies=rlhf_small,oracle,oracle_ft,online_uniform,online_disagreement,ours_p6",
+         "--policies=rlhf_small,ours_rounds,oracle,oracle_ft,online_uniform,"
+         "online_disagreement,ours_p6",
          *TOY], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
         timeout=3600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -97,8 +99,8 @@ def test_report_has_the_tables_and_figures(study):
     timing = json.loads((root / "timing.json").read_text())
     assert [c["policies"] for c in timing["calls"]] == [
         ["baseline", "rlhf_large", "ours"],
-        ["rlhf_small", "oracle", "oracle_ft", "online_uniform", "online_disagreement",
-         "ours_p6"]]
+        ["rlhf_small", "ours_rounds", "oracle", "oracle_ft", "online_uniform",
+         "online_disagreement", "ours_p6"]]
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
@@ -266,6 +268,26 @@ def test_a_budget_run_is_its_family_at_its_label_budget(study):
     assert "media/label_budget.png" in md
 
 
+def test_rounds_ask_ours_budget_over_their_rounds(study):
+    """ours_rounds (Table III's "rounds") asks the large budget, 10 pairs, as two
+    rounds of 5: the second collects from the first round's policy and fine-tunes it
+    on a reward model of both rounds' labels; labels used equal ours'."""
+    root, results = study
+    run = root / "ours_rounds"
+    cfg = json.loads((run / "rlhf_config.json").read_text())
+    assert cfg["variant"] == "finetune" and (cfg["n_pairs"], cfg["rounds"]) == (5, 2)
+    assert not cfg["dataset"]  # its own labels, not the paper's run's
+    assert results["ours_rounds"]["labels_used"] == results["ours"]["labels_used"] == 10
+    for r in (0, 1):
+        assert layout.is_done(run / f"round{r}" / "sac")
+    collected = json.loads((run / "round1" / "dataset" / "manifest.json").read_text())
+    assert collected["policies"]["sac"]["run_dir"] == str(run / "round0" / "sac")
+    assert "sac" in collected["policy_sources"]
+    md = (root / "report.md").read_text()
+    rows = [r["variant"] for r in _md_table(md, "Table III") if r["rated by"] == "default"]
+    assert tables.policy_label("ours_rounds") in rows
+
+
 def test_rerun_continues_without_retraining(study, tmp_path):
     # On a copy: the other tests read the study as its two calls left it.
     root = tmp_path / "paper"
@@ -384,6 +406,9 @@ def test_paper_config_errors_name_the_problem(tmp_path):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p30"])
     with pytest.raises(cli.ConfigError, match="--policies"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p0"])
+    with pytest.raises(cli.ConfigError, match="rounds_of_rounds=4"):
+        paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_rounds",
+                    "--rounds_of_rounds=4"])
     with pytest.raises(cli.ConfigError, match="--video_episodes"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--video_episodes=5"])
     # Ours fine-tunes a baseline: with none trained and none given it stops at once.
