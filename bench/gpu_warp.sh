@@ -24,7 +24,8 @@
 #   SAC_RUNS="..." runs a sweep on Warp alone; SAC_WARM=1 runs each sweep again on the
 #   compilation cache the first filled; EVAL_EVERY sets how often a run is evaluated.
 # WORK=paper (STAGES default "paper"; e.g. STAGES="profile paper" profiles SAC's step on
-#   Warp first, "warp learned paper" checks the env, "paper sac" times SAC after it): `make paper PRESET=gpu` on Warp
+#   Warp first, "warp learned paper" checks the env, "paper sac" times SAC after it):
+#   `make paper PRESET=gpu` on Warp
 #   (--env.impl=warp, contact capacity NACONMAX) through bench/gpu_paper.sh (no
 #   rendering: the report is rendered on a CPU machine from what it brings back), one
 #   call of the study per group of PAPER_GROUPS (";"-separated --policies lists, "all"

@@ -112,7 +112,7 @@ class PaperConfig:
     # ours_rounds (Table III's "rounds"): its label budget split over this many rounds
     # of collect-label-reward-fine-tune, each round's episodes mostly from the policy
     # of the round before, so it compares with ours at equal labels.
-    rounds_of_rounds: int = 2
+    split_rounds: int = 2
     oracle_scale: float = 100.0  # the oracle's reward: this x the per-step score
     # The oracle's reach shaping (study.rlhf.RLHFConfig.shaping), in its reward units:
     # the score pays nothing until the cup moves, and SAC on it alone never found the
@@ -160,9 +160,9 @@ class PaperConfig:
             raise cli.ConfigError("--video_episodes must be 1 to 4 (the episodes kept)")
         if min(self.small_pairs, self.large_pairs, self.trials, self.rated_episodes) < 1:
             raise cli.ConfigError("pair counts, --trials and --rated_episodes must be >= 1")
-        if self.rounds_of_rounds < 1:
-            raise cli.ConfigError(f"--rounds_of_rounds must be >= 1, got "
-                                  f"{self.rounds_of_rounds}")
+        if self.split_rounds < 1:
+            raise cli.ConfigError(f"--split_rounds must be >= 1, got "
+                                  f"{self.split_rounds}")
         unknown = {p for p in self.policy_list
                    if p not in TRAIN_ORDER and not layout.budget_run(p)}
         if unknown or not self.policy_list:
@@ -181,9 +181,9 @@ class PaperConfig:
         for p in self.policy_list:
             base, pairs = recipe_of(p)
             budget = pairs or self.large_pairs
-            if base == "ours_rounds" and budget % self.rounds_of_rounds:
+            if base == "ours_rounds" and budget % self.split_rounds:
                 raise cli.ConfigError(f"--policies: {p} splits {budget} pairs over "
-                                      f"--rounds_of_rounds={self.rounds_of_rounds} rounds: "
+                                      f"--split_rounds={self.split_rounds} rounds: "
                                       "give a budget they divide")
         if self.pool_variant not in (*RECIPES, *ONLINE):
             raise cli.ConfigError(f"--pool_variant must be one of "
@@ -378,7 +378,7 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     n_pairs = pairs or (getattr(cfg, pairs_field) if pairs_field else 1)
     rounds = cfg.ours_rounds if is_ours else 1
     if (recipe or name) == "ours_rounds":  # the budget split over its rounds
-        rounds = cfg.rounds_of_rounds
+        rounds = cfg.split_rounds
         n_pairs //= rounds
     label = rlhf.LabelSimConfig() if not pool else rlhf.LabelSimConfig(pool=pool)
     rcfg = rlhf.RLHFConfig(

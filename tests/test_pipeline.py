@@ -406,9 +406,9 @@ def test_paper_config_errors_name_the_problem(tmp_path):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p30"])
     with pytest.raises(cli.ConfigError, match="--policies"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_p0"])
-    with pytest.raises(cli.ConfigError, match="rounds_of_rounds=4"):
+    with pytest.raises(cli.ConfigError, match="split_rounds=4"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--policies=ours_rounds",
-                    "--rounds_of_rounds=4"])
+                    "--split_rounds=4"])
     with pytest.raises(cli.ConfigError, match="--video_episodes"):
         paper.main(["--preset=cpu", f"--run_root={tmp_path}", "--video_episodes=5"])
     # Ours fine-tunes a baseline: with none trained and none given it stops at once.
