@@ -108,10 +108,11 @@ class PaperConfig:
     rated_episodes: int = 24
     ours_hand_weight: float = 1.0
     ours_learned_weight: float = 1.0
-    ours_rounds: int = 2  # ours' rounds, each asking its whole budget again
+    ours_rounds: int = 1  # ours' rounds, each asking its whole budget again
     # ours_rounds (Table III's "rounds"): its label budget split over this many rounds
     # of collect-label-reward-fine-tune, each round's episodes mostly from the policy
-    # of the round before, so it compares with ours at equal labels.
+    # of the round before, so it compares with ours at equal labels (each round
+    # fine-tunes for finetune_sac's steps: it trains this many times as long).
     split_rounds: int = 2
     oracle_scale: float = 100.0  # the oracle's reward: this x the per-step score
     # The oracle's reach shaping (study.rlhf.RLHFConfig.shaping), in its reward units:
@@ -178,6 +179,11 @@ class PaperConfig:
             if same != p:
                 raise cli.ConfigError(f"--policies: {p} is {same} (its label budget); "
                                       "name that instead")
+        rounds_runs = [p for p in self.policy_list if recipe_of(p)[0] == "ours_rounds"]
+        if rounds_runs and self.ours_rounds != 1:
+            raise cli.ConfigError(f"--policies: {rounds_runs[0]} compares with ours at equal "
+                                  f"labels, but --ours_rounds={self.ours_rounds} has ours ask "
+                                  "its whole budget every round: give --ours_rounds=1")
         for p in self.policy_list:
             base, pairs = recipe_of(p)
             budget = pairs or self.large_pairs
@@ -395,10 +401,8 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         label=label, sac=sac_config(cfg, recipe or name),
         stages=("collect", "label", "reward", "sac"),
     )
-    same = root / paper_run_at(cfg, n_pairs) / layout.DATASET
-    if (recipe or name) == "ours" and not pool and layout.is_done(same / layout.LABELS):
-        # Round 0 of ours sees the very preferences the paper's model at its budget saw;
-        # only what it does with them differs.
+    same = reused_dataset(cfg, root, recipe or name, n_pairs, pool)
+    if same is not None:
         rcfg = dataclasses.replace(rcfg, dataset=str(same), labels=str(
             layout.sim_labels(same, rcfg.seed)))
     _log(f"{name}: " + ("the raters' score as reward" if variant == "oracle" else
@@ -408,6 +412,19 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
                                                                 else ""))
     _, trainer = rlhf.run(rcfg, out, trainer, programs)
     return out, trainer
+
+
+def reused_dataset(cfg: PaperConfig, root: Path, recipe: str, n_pairs: int,
+                   pool: str = "") -> Path | None:
+    """The labelled dataset round 0 of a ``recipe`` run on ``n_pairs`` pairs reuses, if
+    any: ours sees the very preferences the paper's model at its budget saw (only what
+    it does with them differs). ours_rounds asks its own, fewer a round, even where
+    its round's pairs equal another budget's; a re-run against another pool asks its
+    pool."""
+    same = root / paper_run_at(cfg, n_pairs) / layout.DATASET
+    if recipe == "ours" and not pool and layout.is_done(same / layout.LABELS):
+        return same
+    return None
 
 
 def run_online(cfg: PaperConfig, root: Path, name: str,
@@ -492,10 +509,12 @@ def record_call(root: Path, preset: str, call: dict[str, Any] | None) -> dict[st
 
 
 def final_policy(run: Path) -> Path:
-    """The SAC directory of an RLHF run (its last round) or the baseline itself."""
-    rounds = sorted(run.glob(f"round*/{layout.SAC}"))
-    if rounds:
-        return rounds[-1]
+    """The SAC directory of an RLHF run (its configured last round, so a run between
+    rounds is not taken for finished) or the baseline itself."""
+    config = run / layout.RLHF_CONFIG_FILE
+    if config.exists():
+        rounds = int(json.loads(config.read_text()).get("rounds", 1))
+        return layout.round_dir(run, rounds - 1, rounds) / layout.SAC
     return run / layout.SAC if (run / layout.SAC).exists() else run
 
 

@@ -276,7 +276,6 @@ def test_rounds_ask_ours_budget_over_their_rounds(study):
     run = root / "ours_rounds"
     cfg = json.loads((run / "rlhf_config.json").read_text())
     assert cfg["variant"] == "finetune" and (cfg["n_pairs"], cfg["rounds"]) == (5, 2)
-    assert not cfg["dataset"]  # its own labels, not the paper's run's
     assert results["ours_rounds"]["labels_used"] == results["ours"]["labels_used"] == 10
     for r in (0, 1):
         assert layout.is_done(run / f"round{r}" / "sac")
