@@ -63,6 +63,7 @@ EVAL_FILE = "eval.json"  # a baseline run's final evaluation
 BUDGET_FAMILIES: dict[str, tuple[str, ...]] = {
     "rlhf": ("rlhf_small", "rlhf_large"), "ours": ("ours",), "ours_rounds": ("ours_rounds",),
     "online_uniform": ("online_uniform",), "online_disagreement": ("online_disagreement",),
+    "online_entropy": ("online_entropy",),
     "online_clone": ("online_clone",)}
 _BUDGET_RUN = re.compile(rf"^({'|'.join(BUDGET_FAMILIES)})_p([1-9][0-9]*)$")
 

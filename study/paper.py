@@ -16,7 +16,8 @@
    an online variant asks its pairs of that pool) against other simulated pools, rated
    by them;
 5. Table III's label budgets: ``<family>_p<n>`` in ``--policies`` trains that family
-   (``rlhf``, ``ours``, ``online_uniform``, ``online_disagreement``) at n pairs, so
+   (``study.layout.BUDGET_FAMILIES``: the paper's, ours, ours in rounds, online with
+   uniform, disagreement or entropy pairs, online from the clone) at n pairs, so
    every variant can be compared at equal budgets (the GPU preset: 50, 150, 500);
 6. evaluation of every policy (and of the scripted controller, as a humanlike
    reference): success over the paper's 20 trials and over 1000, two-proportion
@@ -60,11 +61,13 @@ from train.online.loop import SUMMARY_FILE as ONLINE_SUMMARY
 # limit loses it first. Ours needs the baseline (and reuses rlhf_large's labels), and
 # so does the oracle's fine-tuning.
 TRAIN_ORDER = ("baseline", "rlhf_large", "ours", "ours_rounds", "oracle", "oracle_ft",
-               "rlhf_small", "online_uniform", "online_disagreement", "online_clone")
+               "rlhf_small", "online_uniform", "online_disagreement", "online_entropy",
+               "online_clone")
 # Online preference learning (train.online) by query rule, at the large label budget.
 # online_clone starts from an offline clone of the scripted controller and keeps its
 # demonstrations (PaperConfig.online_clone).
 ONLINE = {"online_uniform": "uniform", "online_disagreement": "disagreement",
+          "online_entropy": "entropy",
           "online_clone": "disagreement"}
 # How each policy is made: (pairs field of PaperConfig or None, study.rlhf variant,
 # fine-tunes the baseline).
@@ -87,7 +90,7 @@ class PaperConfig:
     # online_clone is the GPU preset's (its offline clone costs CPU minutes of
     # compilation and pretraining): add it here to train it elsewhere.
     policies: str = ("baseline,rlhf_large,ours,ours_rounds,oracle,oracle_ft,rlhf_small,"
-                     "online_uniform,online_disagreement")
+                     "online_uniform,online_disagreement,online_entropy")
     small_pairs: int = 50  # the paper's 100 preferences
     large_pairs: int = 500  # the paper's 1000 preferences
     trials: int = 20  # the paper's evaluation

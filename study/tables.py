@@ -38,6 +38,8 @@ POLICY_LABELS = {
     "oracle_ft": "Oracle as fine-tuning of the baseline (diagnostic upper bound)",
     "online_uniform": "Online RLHF, pairs of the policy's own episodes chosen uniformly",
     "online_disagreement": "Online RLHF, pairs chosen by the ensemble's disagreement",
+    "online_entropy": "Online RLHF, pairs chosen by the entropy of the ensemble's mean "
+                      "preference (B-Pref's entropy sampling)",
     "online_clone": "Online RLHF from an offline clone of the scripted controller, its "
                     "demonstrations kept (disagreement pairs)",
     layout.CLONE: "The offline clone of the scripted controller alone, before RL and "
@@ -50,6 +52,7 @@ FAMILY_LABELS = {"rlhf": "RLHF (paper's method)", "ours": POLICY_LABELS["ours"],
                  "ours_rounds": POLICY_LABELS["ours_rounds"],
                  "online_uniform": POLICY_LABELS["online_uniform"],
                  "online_disagreement": POLICY_LABELS["online_disagreement"],
+                 "online_entropy": POLICY_LABELS["online_entropy"],
                  "online_clone": POLICY_LABELS["online_clone"]}
 
 

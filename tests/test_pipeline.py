@@ -42,7 +42,8 @@ TOY = [
 ]
 POLICIES = {"baseline", "rlhf_small", "rlhf_large", "ours", "ours_rounds", "oracle",
             "oracle_ft",
-            "online_uniform", "online_disagreement", "online_disagreement_pool_reweighted",
+            "online_uniform", "online_disagreement", "online_entropy",
+            "online_disagreement_pool_reweighted",
             "scripted",
             "ours_p6"}
 
@@ -59,7 +60,7 @@ def study(tmp_path_factory):
     done = subprocess.run(
         [sys.executable, "-m", "study.paper", "--preset=cpu", f"--run_root={root}",
          "--policies=rlhf_small,ours_rounds,oracle,oracle_ft,online_uniform,"
-         "online_disagreement,ours_p6",
+         "online_disagreement,online_entropy,ours_p6",
          *TOY], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
         timeout=3600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -100,7 +101,7 @@ def test_report_has_the_tables_and_figures(study):
     assert [c["policies"] for c in timing["calls"]] == [
         ["baseline", "rlhf_large", "ours"],
         ["rlhf_small", "ours_rounds", "oracle", "oracle_ft", "online_uniform",
-         "online_disagreement", "ours_p6"]]
+         "online_disagreement", "online_entropy", "ours_p6"]]
     assert timing["wall_s"] == pytest.approx(sum(c["wall_s"] for c in timing["calls"]))
     assert f"{timing['wall_s'] / 60:.1f} min for the whole study over 2 calls" in md
     assert "trained on cpu (cpu)" in md
@@ -228,15 +229,16 @@ def test_oracle_gold_watch_and_other_pool(study):
 
 
 def test_online_runs_are_assessed_at_the_large_budget(study):
-    """Both online rules train to the large label budget, their final policy is a SAC run
+    """The online rules train to the large label budget, their final policy is a SAC run
     the assessor loaded, and Table III has their rows with the labels they used; the
-    second reuses the first one's compiled programs."""
+    later ones reuse the first one's compiled programs."""
     root, results = study
     md = (root / "report.md").read_text()
     t3 = {r["variant"]: r for r in _md_table(md, "Table III") if r["rated by"] == "default"}
     # online_clone (from the scripted controller's clone) is the GPU preset's alone.
     trained = {n: rule for n, rule in paper.ONLINE.items() if n != "online_clone"}
-    assert set(trained) == {"online_uniform", "online_disagreement"} <= set(results)
+    assert set(trained) == {"online_uniform", "online_disagreement",
+                            "online_entropy"} <= set(results)
     for name, rule in trained.items():
         summary = json.loads((root / name / "summary.json").read_text())
         assert summary["selection"] == rule and summary["pairs_asked"] == 10
@@ -247,7 +249,7 @@ def test_online_runs_are_assessed_at_the_large_budget(study):
     # One call's online runs share their programs: the second compiles nothing.
     compiled = [json.loads((root / name / "summary.json").read_text())["programs_compiled"]
                 for name in trained]
-    assert compiled == [4, 0]
+    assert compiled == [4, 0, 0]
 
 
 def test_a_budget_run_is_its_family_at_its_label_budget(study):
