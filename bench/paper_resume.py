@@ -32,13 +32,14 @@ def resume(root: Path, cfg: study_paper.PaperConfig) -> list[str]:
     def finished(name: str) -> bool:
         return layout.is_done(layout.assessment(root, name))
 
-    # Ours at a label budget fine-tunes on the trajectories of the paper's run at that
-    # budget, which do not travel: an unfinished one redoes that run too.
+    # A run that starts from another run's labelled trajectories (ours, from the paper's
+    # run at its budget) needs them here, and they do not travel: an unfinished one
+    # redoes its source too.
     redo = set()
     for name in cfg.policy_list:
-        family, pairs = study_paper.recipe_of(name)
-        if family == "ours" and not finished(name):
-            redo.add(study_paper.paper_run_at(cfg, pairs or cfg.large_pairs))
+        source = study_paper.label_source(cfg, *study_paper.recipe_of(name))
+        if source and not finished(name):
+            redo.add(source)
     todo = []
     for name in cfg.policy_list:
         if name not in redo and (finished(name) or study_paper.assessable(root / name)):

@@ -187,10 +187,9 @@ class PaperConfig:
             raise cli.ConfigError(f"--policies: {rounds_runs[0]} compares with ours at equal "
                                   f"labels, but --ours_rounds={self.ours_rounds} has ours ask "
                                   "its whole budget every round: give --ours_rounds=1")
-        for p in self.policy_list:
-            base, pairs = recipe_of(p)
-            budget = pairs or self.large_pairs
-            if base == "ours_rounds" and budget % self.split_rounds:
+        for p in rounds_runs:
+            budget = recipe_of(p)[1] or self.large_pairs
+            if budget % self.split_rounds:
                 raise cli.ConfigError(f"--policies: {p} splits {budget} pairs over "
                                       f"--split_rounds={self.split_rounds} rounds: "
                                       "give a budget they divide")
@@ -382,11 +381,12 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     from study import rlhf
 
     out = root / name
-    pairs_field, variant, from_baseline = RECIPES[recipe or name]
+    recipe = recipe or name
+    pairs_field, variant, from_baseline = RECIPES[recipe]
     is_ours = variant == "finetune"
     n_pairs = pairs or (getattr(cfg, pairs_field) if pairs_field else 1)
     rounds = cfg.ours_rounds if is_ours else 1
-    if (recipe or name) == "ours_rounds":  # the budget split over its rounds
+    if recipe == "ours_rounds":  # the budget split over its rounds
         rounds = cfg.split_rounds
         n_pairs //= rounds
     label = rlhf.LabelSimConfig() if not pool else rlhf.LabelSimConfig(pool=pool)
@@ -401,10 +401,10 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
         shaping=(cfg.oracle_shaping if variant == "oracle" else cfg.ours_shaping if is_ours
                  else 0.0),
         collect=dataclasses.replace(rlhf.CollectConfig(), batch_size=cfg.collect_batch),
-        label=label, sac=sac_config(cfg, recipe or name),
+        label=label, sac=sac_config(cfg, recipe),
         stages=("collect", "label", "reward", "sac"),
     )
-    same = reused_dataset(cfg, root, recipe or name, n_pairs, pool)
+    same = reused_dataset(cfg, root, recipe, n_pairs, pool)
     if same is not None:
         rcfg = dataclasses.replace(rcfg, dataset=str(same), labels=str(
             layout.sim_labels(same, rcfg.seed)))
@@ -417,17 +417,26 @@ def run_rlhf(cfg: PaperConfig, root: Path, name: str, baseline: Path, trainer: A
     return out, trainer
 
 
+def label_source(cfg: PaperConfig, recipe: str, pairs: int | None = None,
+                 pool: str = "") -> str | None:
+    """The run whose labelled trajectories round 0 of a ``recipe`` run on ``pairs``
+    pairs (default the large budget) reuses, if any: ours sees the very preferences the
+    paper's model at its budget saw (only what it does with them differs). ours_rounds
+    asks its own, fewer a round, even where its round's pairs equal another budget's; a
+    re-run against another pool asks its pool. The one rule for what a run waits for
+    (`prerequisites`) and what a resumed study redoes with it (`bench.paper_resume`)."""
+    if recipe == "ours" and not pool:
+        return paper_run_at(cfg, pairs or cfg.large_pairs)
+    return None
+
+
 def reused_dataset(cfg: PaperConfig, root: Path, recipe: str, n_pairs: int,
                    pool: str = "") -> Path | None:
-    """The labelled dataset round 0 of a ``recipe`` run on ``n_pairs`` pairs reuses, if
-    any: ours sees the very preferences the paper's model at its budget saw (only what
-    it does with them differs). ours_rounds asks its own, fewer a round, even where
-    its round's pairs equal another budget's; a re-run against another pool asks its
-    pool."""
-    same = root / paper_run_at(cfg, n_pairs) / layout.DATASET
-    if recipe == "ours" and not pool and layout.is_done(same / layout.LABELS):
-        return same
-    return None
+    """The labelled dataset under ``root`` that round 0 of such a run reuses: its
+    `label_source`'s, once labelled (else the run asks its own)."""
+    source = label_source(cfg, recipe, n_pairs, pool)
+    same = root / source / layout.DATASET if source else None
+    return same if same is not None and layout.is_done(same / layout.LABELS) else None
 
 
 def run_online(cfg: PaperConfig, root: Path, name: str,
@@ -599,8 +608,8 @@ def prerequisites(cfg: PaperConfig, steps: Sequence[Step]) -> dict[str, tuple[st
     out: dict[str, tuple[str, ...]] = {}
     for s in steps:
         needs = [layout.BASELINE] if from_baseline(s.recipe) else []
-        if s.recipe == "ours" and not s.pool:
-            needs.append(paper_run_at(cfg, s.pairs or cfg.large_pairs))
+        if source := label_source(cfg, s.recipe, s.pairs, s.pool):
+            needs.append(source)
         out[s.name] = tuple(n for n in needs if n in names and n != s.name)
     return out
 

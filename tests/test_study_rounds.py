@@ -22,9 +22,19 @@ def _labelled(root: Path, run: str) -> None:
     layout.mark_done(labels)
 
 
-def test_only_ours_reuses_the_paper_runs_labels(tmp_path: Path) -> None:
-    """ours at 5 pairs starts from rlhf_small's labels; ours_rounds at 10 pairs asks 5 a
-    round, the same count, but asks them itself; a re-run against a pool asks its pool."""
+def test_only_ours_reuses_the_paper_runs_labels() -> None:
+    """ours at 5 pairs starts from rlhf_small's labels, at the large budget from
+    rlhf_large's; ours_rounds at 10 pairs asks 5 a round, the same count, but asks them
+    itself; a re-run against a pool asks its pool."""
+    cfg = _cfg()
+    assert paper.label_source(cfg, "ours", 5) == "rlhf_small"
+    assert paper.label_source(cfg, "ours") == "rlhf_large"
+    assert paper.label_source(cfg, "ours", 150) == "rlhf_p150"
+    assert paper.label_source(cfg, "ours_rounds", 5) is None
+    assert paper.label_source(cfg, "ours", 5, pool="reweighted") is None
+
+
+def test_the_labels_are_reused_once_they_are_here(tmp_path: Path) -> None:
     cfg = _cfg()
     _labelled(tmp_path, "rlhf_small")
     assert paper.reused_dataset(cfg, tmp_path, "ours", 5) == (
