@@ -47,13 +47,11 @@ POLICY_LABELS = {
 }
 
 
-# Each budget family's label (`study.layout.BUDGET_FAMILIES`).
-FAMILY_LABELS = {"rlhf": "RLHF (paper's method)", "ours": POLICY_LABELS["ours"],
-                 "ours_rounds": POLICY_LABELS["ours_rounds"],
-                 "online_uniform": POLICY_LABELS["online_uniform"],
-                 "online_disagreement": POLICY_LABELS["online_disagreement"],
-                 "online_entropy": POLICY_LABELS["online_entropy"],
-                 "online_clone": POLICY_LABELS["online_clone"]}
+# Each budget family's label (`study.layout.BUDGET_FAMILIES`): its large-budget run's,
+# but the paper's, whose runs name their budget.
+FAMILY_LABELS = {family: POLICY_LABELS[runs[-1]]
+                 for family, runs in layout.BUDGET_FAMILIES.items()}
+FAMILY_LABELS["rlhf"] = "RLHF (paper's method)"
 
 
 def policy_label(name: str) -> str:
