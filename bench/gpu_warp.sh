@@ -23,8 +23,8 @@
 #   STAGES (default "jax warp learned sac") picks stages: STAGES=sac SAC_IMPLS=warp
 #   SAC_RUNS="..." runs a sweep on Warp alone; SAC_WARM=1 runs each sweep again on the
 #   compilation cache the first filled; EVAL_EVERY sets how often a run is evaluated.
-# WORK=paper (STAGES default "paper"; e.g. STAGES="profile paper" profiles SAC's step on
-#   Warp first, "warp learned paper" checks the env, "paper sac" times SAC after it):
+# WORK=paper (STAGES default "paper"; e.g. "warp learned paper" checks the env first,
+#   "paper profile sac" profiles and times SAC after it; stages run in this file's order):
 #   `make paper PRESET=gpu` on Warp
 #   (--env.impl=warp, contact capacity NACONMAX) through bench/gpu_paper.sh (no
 #   rendering: the report is rendered on a CPU machine from what it brings back), one
@@ -88,14 +88,6 @@ if [ "${1:-}" = --work ]; then
       --env.warp_naconmax=$(( 32 * $(echo $lb | tr , '\n' | sort -n | tail -1) )) \
       --out=$work/env_learned_warp.json 2>&1
   fi
-  if has profile; then
-    stage "profile: SAC's training step on Warp"
-    timeout ${PROFILE_S:-600} python -m bench.profile_sac --env_impl=warp \
-      --trace_dir=/tmp/sac_trace --out=$work/profile.json ${PROFILE_ARGS:-} 2>&1 \
-      | grep --line-buffered -v -i "import warp\|import mujoco_warp"
-    tar czf $work/.trace.tgz -C /tmp sac_trace 2>/dev/null \
-      && [ $(stat -c %s $work/.trace.tgz) -lt 15000000 ] && mv $work/.trace.tgz $work/trace.tgz
-  fi
   if has paper; then
     # bench/gpu_paper.sh runs the study (one implementation of its run root, what it
     # keeps and what it brings back); its output goes to $work/out, which calls copy.
@@ -109,9 +101,18 @@ if [ "${1:-}" = --work ]; then
         PAPER_ARGS="$warp $policies ${PAPER_ARGS:-}" bash bench/gpu_paper.sh \
         || { echo "the study failed in group $group" > $work/FAILED; exit 1; }
     done
-    # STAGES="paper sac": SAC's timing after the study, on the Warp kernels it compiled.
-    has sac || { stage "all done"; touch $work/DONE; exit 0; }
   fi
+  if has profile; then
+    stage "profile: SAC's training step on Warp"
+    timeout ${PROFILE_S:-600} python -m bench.profile_sac --env_impl=warp \
+      --trace_dir=/tmp/sac_trace --out=$work/profile.json ${PROFILE_ARGS:-} 2>&1 \
+      | grep --line-buffered -v -i "import warp\|import mujoco_warp"
+    tar czf $work/.trace.tgz -C /tmp sac_trace 2>/dev/null \
+      && [ $(stat -c %s $work/.trace.tgz) -lt 15000000 ] && mv $work/.trace.tgz $work/trace.tgz
+  fi
+  # STAGES="paper profile sac": the profile and SAC's timing after the study, on the Warp
+  # kernels it compiled (the study first: it is what a session's device time must finish).
+  has paper && ! has sac && { stage "all done"; touch $work/DONE; exit 0; }
   if has sac && { ! has warp || python - $work/warp.json <<'EOF'
 import json, sys
 rows = json.load(open(sys.argv[1]))["rows"]
