@@ -268,10 +268,11 @@ def cpu_config() -> PaperConfig:
 
 def gpu_config() -> PaperConfig:
     """One H100: the real study. Every SAC run has 489 steps an epoch of 1024 envs, so
-    all of them share one compiled program (`shared_trainer`)."""
+    all of them share one compiled program (`shared_trainer`); each has a set length, so
+    all start from SAC's fixed-length GPU preset (the highest step rate)."""
     # One checkpoint a run (the latest), so a run directory travels in a few MB.
-    base = dataclasses.replace(sac.gpu_preset(), checkpoint_replay=False, checkpoint_every=1,
-                               keep_checkpoints=1)
+    base = dataclasses.replace(sac.gpu_fixed_length_preset(), checkpoint_replay=False,
+                               checkpoint_every=1, keep_checkpoints=1)
     online = online_presets["gpu"]()
     return PaperConfig(
         baseline_sac=dataclasses.replace(base, num_timesteps=3_500_000, num_evals=7),

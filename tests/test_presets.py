@@ -36,3 +36,18 @@ def test_the_table_shows_what_each_preset_sets():
     assert t["study.rlhf"]["gpu"]["reward.max_epochs"] == 500
     default = sac.SACConfig()
     assert presets.differences(dataclasses.replace(default, tau=0.5), default) == {"tau": 0.5}
+
+
+def test_gpu_presets_split_by_what_a_run_pays_for():
+    """A run trained until it succeeds takes the sweep's fastest setting to 95%; every
+    study run has a set length and pays per step, so it keeps the fixed-length preset's
+    sizes (which also keeps the study's runs on one compiled program)."""
+    fast, fixed = sac.gpu_preset(), sac.gpu_fixed_length_preset()
+    fast.validate()
+    assert (fast.batch_size, fixed.batch_size) == (8192, 1024)
+    assert baseline.PRESETS["gpu"]().sac == fast
+    g = paper.gpu_config()
+    for cfg in (g.baseline_sac, g.rlhf_sac, g.finetune_sac, g.oracle_sac, g.online.sac,
+                g.online_clone.sac):
+        assert (cfg.num_envs, cfg.batch_size, cfg.grad_updates_per_step) == (
+            fixed.num_envs, fixed.batch_size, fixed.grad_updates_per_step)

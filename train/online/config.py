@@ -10,7 +10,7 @@ from mjx_stretch.env import EnvConfig
 from models.reward_model import RewardModelConfig
 from train.online.queries import SELECTIONS
 from train.reward.config import RewardTrainConfig
-from train.sac.config import SACConfig, cpu_preset, gpu_preset, tiny_preset
+from train.sac.config import SACConfig, cpu_preset, gpu_fixed_length_preset, tiny_preset
 
 LABELLERS = ("sim", "people")
 
@@ -138,9 +138,11 @@ def cpu() -> OnlineConfig:
 
 
 def gpu() -> OnlineConfig:
-    """One GPU: the SAC GPU preset's networks and replay at 4M steps, 20 rounds,
-    1000 pairs (the paper's largest label set) asked 50 a round."""
-    sac = dataclasses.replace(gpu_preset(), num_timesteps=4_096_000, eval_episodes=256)
+    """One GPU: SAC's fixed-length GPU preset (a schedule of set length pays per env
+    step) at 4M steps, 20 rounds, 1000 pairs (the paper's largest label set) asked 50 a
+    round."""
+    sac = dataclasses.replace(gpu_fixed_length_preset(), num_timesteps=4_096_000,
+                              eval_episodes=256)
     return OnlineConfig(
         sac=sac, reward=_reward_defaults(max_epochs=200, patience=20),
         query_every=204_800, pairs_per_round=50, label_budget=1000, candidates=1000,

@@ -45,7 +45,14 @@ above it):
 from __future__ import annotations
 
 from train.sac.checkpoint import check_source_run, load_policy
-from train.sac.config import PRESETS, SACConfig, cpu_preset, gpu_preset, tiny_preset
+from train.sac.config import (
+    PRESETS,
+    SACConfig,
+    cpu_preset,
+    gpu_fixed_length_preset,
+    gpu_preset,
+    tiny_preset,
+)
 from train.sac.loop import (
     NonFiniteError,
     TrainResult,
@@ -78,7 +85,7 @@ from train.sac.trainer import (
 )
 
 __all__ = [
-    "SACConfig", "PRESETS", "cpu_preset", "gpu_preset", "tiny_preset",
+    "SACConfig", "PRESETS", "cpu_preset", "gpu_preset", "gpu_fixed_length_preset", "tiny_preset",
     "PolicyFn", "make_networks", "make_policy_fn", "with_random_switch", "init_normalizer",
     "ReplayState", "EnvMajorReplay",
     "TrainingState", "RunState", "Trainer", "make_trainer", "TooLargeError", "estimate_memory",

@@ -185,19 +185,27 @@ def cpu_preset() -> SACConfig:
     )
 
 
-def gpu_preset() -> SACConfig:
-    """One GPU: 1024 envs, replay ratio 8 (8 x 1024 samples per 1024 new).
-
-    Sized so one batched env step and its 8 updates take similar time; 6M steps is
-    where the hand-coded baseline ends above 95% success (BENCHMARKS.md, "RLHF against
-    the baseline"), evaluated every 600k steps.
-    """
+def gpu_fixed_length_preset() -> SACConfig:
+    """One GPU, for runs of a set length (the study's baseline, fine-tunes and online
+    schedules), which pay per env step: 1024 envs, 8 updates of 1024 samples per 1024
+    new (replay ratio 8), the highest step rate; one batched env step and its 8 updates
+    take similar time. Evaluated every 600k of its 6M steps."""
     return SACConfig(
         num_envs=1024, num_timesteps=6_000_000, batch_size=1024, grad_updates_per_step=8,
         learning_rate=3e-4, discounting=0.97, reward_scaling=1.0, min_replay_size=32_768,
         max_replay_size=2_097_152, hidden_sizes=(256, 256, 256), layer_norm=True,
         num_evals=10, eval_episodes=512, checkpoint_every=5,
     )
+
+
+def gpu_preset() -> SACConfig:
+    """One GPU, for a run trained until it succeeds (`make train-baseline PRESET=gpu`):
+    the setting of `bench.sac_sweep` that reached 95% success soonest in wall-clock
+    (BENCHMARKS.md, "Time to result on one GPU"). Batches of 8192 cost about a fifth of
+    the step rate but reach 95% on fewer samples; its 3.6M steps (evaluated every 360k)
+    leave room past the samples it first passed 95% on, so a run ends above it."""
+    return dataclasses.replace(gpu_fixed_length_preset(), batch_size=8192,
+                               num_timesteps=3_600_000)
 
 
 def tiny_preset() -> SACConfig:
