@@ -1,7 +1,8 @@
 """Replay sampling alone: our env-group-stratified gather vs a flat ``take`` (brax's way).
 
 Times a jitted scan of 64 draws of ``updates x batch`` transitions from a full
-buffer at the GPU preset's sizes (1024 envs, batch 1024, 8 updates a step, 64 rows):
+buffer at the fixed-length GPU preset's sizes (1024 envs, batch 1024, 8 updates a step,
+64 rows; `sac.gpu_fixed_length_preset`):
 the part of a SAC step where the two loops' replay code differs.
 
 - ``grouped (ours)``: `train.sac.EnvMajorReplay.sample`, checked here to draw exactly
