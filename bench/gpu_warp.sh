@@ -2,10 +2,11 @@
 # Work on MJX's Warp backend on one GPU (issues 14, 17 and 18), run in a process session
 # of its own (setsid) on the warm device machine so that it outlives one call's limit;
 # each call adds what it carries, waits up to WAIT_S and brings back what is finished.
-# warp-lang is too large for one call (bench/warp_parts.sh), so:
-#   call 1: carry [".wheels", ".warp/part_aa"]                     starts the work
-#   call 2: carry [".warp/part_ab", ".warp/part_ac", ".warp/SHA256"] the rest of warp-lang
-#   call 3...: carry []                                            waits, brings back
+# warp-lang is too large for one call (bench/warp_parts.sh), and a call carries 64 MiB
+# with the working tree, so pieces go as many to a call as fit beside it; one a call:
+#   call 1: carry [".wheels", ".warp/SHA256"] (and .warp/kernels.tgz)  starts the work
+#   calls 2-4: carry [".warp/part_aa"], [".warp/part_ab"], [".warp/part_ac"]
+#   then: carry []                                                   waits, brings back
 # A call brings back warp_kernels.tgz, Warp's compiled kernels: copy it to .warp/kernels.tgz
 # and carry it in a later session's call, with the last piece or before (it saves the minutes a
 # fresh machine spends compiling them; Warp recompiles what does not match).
@@ -166,7 +167,7 @@ for f in .warp/part_aa .warp/part_ab .warp/part_ac .warp/SHA256; do
     && mv "$work/parts/.tmp" "$work/parts/${f#.warp/}" && echo "kept $f"
 done
 if [ ! -f $work/started ]; then
-  [ -d .wheels ] || { echo "the first call carries .wheels (and .warp/part_aa)"; exit 2; }
+  [ -d .wheels ] || { echo "the first call carries .wheels"; exit 2; }
   pip install -q --no-deps --target /tmp/site .wheels/*.whl > /tmp/pip.log 2>&1 \
     || { tail -5 /tmp/pip.log; exit 1; }
   rm -rf /tmp/warp_repo && mkdir /tmp/warp_repo && cp -r $(ls -A | grep -v '^\.warp$') /tmp/warp_repo/
