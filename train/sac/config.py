@@ -188,8 +188,8 @@ def cpu_preset() -> SACConfig:
 def gpu_fixed_length_preset() -> SACConfig:
     """One GPU, for runs of a set length (the study's baseline, fine-tunes and online
     schedules), which pay per env step: 1024 envs, 8 updates of 1024 samples per 1024
-    new (replay ratio 8), the highest step rate; one batched env step and its 8 updates
-    take similar time. Evaluated every 600k of its 6M steps."""
+    new (replay ratio 8), the highest step rate (acting, not the updates, is most of its
+    step: BENCHMARKS.md, "The profile on one H100"). Evaluated every 600k of its 6M steps."""
     return SACConfig(
         num_envs=1024, num_timesteps=6_000_000, batch_size=1024, grad_updates_per_step=8,
         learning_rate=3e-4, discounting=0.97, reward_scaling=1.0, min_replay_size=32_768,
