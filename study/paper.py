@@ -436,8 +436,10 @@ def reused_dataset(cfg: PaperConfig, root: Path, recipe: str, n_pairs: int,
     """The labelled dataset under ``root`` that round 0 of such a run reuses: its
     `label_source`'s, once labelled (else the run asks its own)."""
     source = label_source(cfg, recipe, n_pairs, pool)
-    same = root / source / layout.DATASET if source else None
-    return same if same is not None and layout.is_done(same / layout.LABELS) else None
+    if source is None:
+        return None
+    same = root / source / layout.DATASET
+    return same if layout.is_done(same / layout.LABELS) else None
 
 
 def run_online(cfg: PaperConfig, root: Path, name: str,
